@@ -1,0 +1,1 @@
+"""Implicit vessel surfaces behind one small protocol (see base.ImplicitSurface)."""
