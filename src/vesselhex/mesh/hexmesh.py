@@ -17,8 +17,9 @@ import numpy as np
 class HexMesh:
     """points: (N, 3) float64; cells: (ne, (p+1)^3) int32/int64 tensor-ordered;
     cell_block: (ne,) int32 block id; bfaces: (nf, (p+1)^2) tensor-ordered boundary quads;
-    bface_tag: (nf,) int32 (1 = wall, 2 + k = cap k); tag_names: {tag: name};
-    volume_name: physical name of the volume."""
+    bface_tag: (nf,) int32 (1 = wall, 2 + k = cap k); tag_names: {tag: name} for boundary tags;
+    cell_region: (ne,) int32 volume region of each cell (0 unless several lumina share a file);
+    region_names: {region: physical name of that volume}."""
 
     points: np.ndarray
     cells: np.ndarray
@@ -27,7 +28,14 @@ class HexMesh:
     bfaces: np.ndarray
     bface_tag: np.ndarray
     tag_names: dict = field(default_factory=dict)
-    volume_name: str = "volume"
+    cell_region: np.ndarray | None = None
+    region_names: dict = field(default_factory=lambda: {0: "volume"})
+
+    def regions(self) -> np.ndarray:
+        """(ne,) int32 region of each cell (zeros when cell_region is None)."""
+        if self.cell_region is None:
+            return np.zeros(self.n_cells, dtype=np.int32)
+        return self.cell_region
 
     @property
     def n_cells(self) -> int:
