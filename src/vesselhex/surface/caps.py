@@ -1,0 +1,370 @@
+"""Open ends (rims) and planar caps of a vessel surface; `prepare_surface` runs the whole input stage.
+
+A rim is a boundary loop of the cleaned surface that looks like a vessel opening: planar
+(relative to its radius), with the wall leaving it roughly perpendicular to its plane.
+Each rim is closed by a planar triangulation in its fitted plane. Already closed inputs are
+searched for flat caps (connected coplanar, roughly circular regions).
+All tolerances are relative to the loop or vessel size, so metres and millimetres behave alike.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from vesselhex.errors import InputError
+from vesselhex.surface import clean
+from vesselhex.surface.read import read_surface
+
+# A boundary loop is an opening when all of these hold (dimensionless):
+RIM_MIN_EDGES = 6          # fewer edges: a missing triangle or two
+RIM_MAX_PLANARITY = 0.25   # max distance of the rim to its plane / rim radius
+RIM_MAX_WALL_TILT = 0.6    # mean |wall face normal . plane normal| along the rim (0 = wall perpendicular)
+RIM_MIN_RADIUS_EDGES = 1.5 # rim radius / mean rim edge length (a tiny hole is ~1)
+
+# Flat caps of closed inputs:
+CAP_MAX_ANGLE_DEG = 2.0    # adjacent faces in one flat region
+CAP_MIN_FACES = 4
+CAP_MAX_PLANARITY = 0.02   # max distance of region vertices to its plane / radius
+CAP_AREA_RATIO = (0.6, 1.3)  # region area / (pi r^2)
+CAP_MAX_RADIUS_SPREAD = 0.5  # (max - min) rim distance to centre / mean
+CAP_MAX_WALL_TILT = 0.6
+
+
+@dataclass
+class Cap:
+    """A planar end of the vessel (inlet/outlet).
+
+    centre: (3,) point in the cap plane (rim centroid projected onto the fitted plane).
+    normal: (3,) unit normal pointing OUT of the vessel.
+    radius: mean distance of the rim vertices to centre (length units).
+    loop:   (k,) vertex ids of the rim, in order (into PreparedSurface.V).
+    faces:  (j,) ids of the cap triangles (into PreparedSurface.F).
+    """
+
+    centre: np.ndarray
+    normal: np.ndarray
+    radius: float
+    loop: np.ndarray
+    faces: np.ndarray
+
+
+@dataclass
+class PreparedSurface:
+    """A closed, manifold, outward-oriented, single-component vessel surface with its caps.
+
+    V: (n, 3) float64 vertices (input units times scale); F: (m, 3) int64 triangles, outward.
+    caps: one Cap per vessel end; was_open: True if the input had open rims that were capped here.
+    """
+
+    V: np.ndarray
+    F: np.ndarray
+    caps: list[Cap] = field(default_factory=list)
+    was_open: bool = False
+
+    @property
+    def cap_faces(self) -> np.ndarray:
+        """(j,) ids of all cap triangles."""
+        if not self.caps:
+            return np.zeros(0, dtype=np.int64)
+        return np.concatenate([c.faces for c in self.caps]).astype(np.int64)
+
+    @property
+    def wall_faces(self) -> np.ndarray:
+        """(m - j,) ids of triangles that are not on a cap."""
+        mask = np.ones(len(self.F), dtype=bool)
+        mask[self.cap_faces] = False
+        return np.flatnonzero(mask)
+
+
+def prepare_surface(
+    path_or_arrays: str | Path | tuple[np.ndarray, np.ndarray], scale: float = 1.0
+) -> PreparedSurface:
+    """Read (or take (V, F)), clean, check, cap open ends and orient a vessel surface outward.
+
+    scale multiplies the coordinates (unit conversion, e.g. 1000 for metres -> millimetres).
+    Raises InputError for unreadable files, several components, non-manifold or non-orientable
+    surfaces, and holes that are not vessel openings.
+    """
+    if isinstance(path_or_arrays, (str, Path)):
+        V, F = read_surface(path_or_arrays)
+    else:
+        V, F = path_or_arrays
+        V = np.asarray(V, dtype=np.float64)
+        F = np.asarray(F, dtype=np.int64)
+        if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+            raise InputError("surface arrays must be V (n, 3) and F (m, 3)")
+    if not (np.isfinite(scale) and scale > 0):
+        raise InputError(f"surface scale must be a positive number, got {scale}")
+    V, F = clean.clean_surface(V * float(scale), F)
+    loops = boundary_loops(F)
+    if loops:
+        V, F, caps = cap_open_ends(V, F, loops)
+        was_open = True
+    else:
+        caps = []
+        was_open = False
+    F = clean.orient_outward(V, F)
+    if not loops:
+        caps = find_flat_caps(V, F)
+    for c in caps:
+        c.normal = _outward_normal(V, F[c.faces], c.normal)
+    return PreparedSurface(V=V, F=F, caps=caps, was_open=was_open)
+
+
+def boundary_loops(F: np.ndarray) -> list[np.ndarray]:
+    """Ordered vertex loops of edges used by one triangle (F consistently oriented, vertex-manifold).
+
+    Each loop follows the triangles' own direction along the boundary.
+    """
+    E, he2e, count = clean.edge_table(F)
+    he = np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2)
+    b = he[count[he2e] == 1]
+    if len(b) == 0:
+        return []
+    nxt = {int(a): int(c) for a, c in b}  # boundary vertices only (small)
+    if len(nxt) != len(b):
+        raise InputError("surface boundary is not a set of simple loops")
+    loops: list[np.ndarray] = []
+    seen: set[int] = set()
+    for start in nxt:
+        if start in seen:
+            continue
+        loop = [start]
+        seen.add(start)
+        v = nxt[start]
+        while v != start:
+            if v in seen or v not in nxt:
+                raise InputError("surface boundary is not a set of simple loops")
+            loop.append(v)
+            seen.add(v)
+            v = nxt[v]
+        loops.append(np.array(loop, dtype=np.int64))
+    return loops
+
+
+def fit_plane(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares plane through points (k, 3): (centroid (3,), unit normal (3,))."""
+    c = P.mean(axis=0)
+    _, _, vt = np.linalg.svd(P - c, full_matrices=False)
+    return c, vt[2]
+
+
+def face_normals(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unit normals (m, 3), areas (m,))."""
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    a = np.linalg.norm(n, axis=1)
+    return n / np.maximum(a, 1e-300)[:, None], 0.5 * a
+
+
+@dataclass
+class LoopStats:
+    n_edges: int
+    centre: np.ndarray
+    normal: np.ndarray
+    radius: float
+    planarity: float       # max |distance to plane| / radius
+    wall_tilt: float       # mean |n_wall . n_plane| of the faces along the loop
+    radius_edges: float    # radius / mean edge length
+
+
+def loop_stats(V: np.ndarray, F: np.ndarray, loop: np.ndarray, Fn: np.ndarray | None = None) -> LoopStats:
+    P = V[loop]
+    seg = np.roll(P, -1, axis=0) - P
+    L = np.linalg.norm(seg, axis=1)
+    mid = P + 0.5 * seg
+    # length-weighted centroid is insensitive to uneven rim sampling
+    c0 = (mid * L[:, None]).sum(0) / max(L.sum(), 1e-300)
+    _, n = fit_plane(P)
+    c = c0 - np.dot(c0 - P.mean(0), n) * n
+    r = float(np.linalg.norm(P - c, axis=1).mean())
+    planarity = float(np.abs((P - c) @ n).max() / max(r, 1e-300))
+    if Fn is None:
+        Fn, _ = face_normals(V, F)
+    onloop = np.zeros(len(V), dtype=bool)
+    onloop[loop] = True
+    adj = np.flatnonzero(onloop[F].sum(1) >= 2)
+    tilt = float(np.abs(Fn[adj] @ n).mean()) if len(adj) else 1.0
+    return LoopStats(len(loop), c, n, r, planarity, tilt, r / max(L.mean(), 1e-300))
+
+
+def is_rim(s: LoopStats) -> bool:
+    return (
+        s.n_edges >= RIM_MIN_EDGES
+        and s.planarity <= RIM_MAX_PLANARITY
+        and s.wall_tilt <= RIM_MAX_WALL_TILT
+        and s.radius_edges >= RIM_MIN_RADIUS_EDGES
+    )
+
+
+def cap_open_ends(
+    V: np.ndarray, F: np.ndarray, loops: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, list[Cap]]:
+    """Close every boundary loop with a planar cap; InputError for loops that are not openings.
+
+    Returns (V', F', caps); cap normals are provisional until the surface is oriented outward.
+    """
+    Fn, _ = face_normals(V, F)
+    stats = [loop_stats(V, F, lp, Fn) for lp in loops]
+    for lp, s in zip(loops, stats):
+        if not is_rim(s):
+            x = s.centre
+            why = (
+                "far from planar" if s.planarity > RIM_MAX_PLANARITY and s.n_edges >= RIM_MIN_EDGES
+                else "too small" if s.n_edges < RIM_MIN_EDGES or s.radius_edges < RIM_MIN_RADIUS_EDGES
+                else "the wall does not leave it like a vessel end"
+            )
+            raise InputError(
+                f"surface has a hole that is not an open end ({s.n_edges} edges near "
+                f"{x[0]:.6g},{x[1]:.6g},{x[2]:.6g}; {why})"
+            )
+    newV = [V]
+    newF = [F]
+    caps: list[Cap] = []
+    nv, nf = len(V), len(F)
+    for lp, s in zip(loops, stats):
+        cv, cf = triangulate_loop(V, lp, s.centre, s.normal, nv)
+        ids = np.arange(nf, nf + len(cf), dtype=np.int64)
+        newV.append(cv)
+        newF.append(cf)
+        nv += len(cv)
+        nf += len(cf)
+        caps.append(Cap(centre=s.centre, normal=s.normal, radius=s.radius, loop=lp, faces=ids))
+    return np.vstack(newV), np.vstack(newF), caps
+
+
+def _plane_coords(P: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
+    a = np.cross(n, [1.0, 0, 0])
+    if np.linalg.norm(a) < 0.5:
+        a = np.cross(n, [0, 1.0, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    d = P - c
+    return np.stack([d @ a, d @ b], axis=1)
+
+
+def triangulate_loop(
+    V: np.ndarray, loop: np.ndarray, c: np.ndarray, n: np.ndarray, first_new: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Planar cap for an oriented boundary loop: (new vertices (k, 3), triangles (j, 3)).
+
+    The cap triangles traverse each rim edge opposite to the wall, so the closed surface stays
+    consistently oriented. A fan from the centre is used when it is valid in the plane
+    (the rim is star-shaped around the centre); otherwise the loop is ear-clipped.
+    """
+    a = loop
+    b = np.roll(loop, -1)
+    uv = _plane_coords(V[loop], c, n)
+    uvb = np.roll(uv, -1, axis=0)
+    cross = uv[:, 0] * uvb[:, 1] - uv[:, 1] * uvb[:, 0]  # signed area of (centre, a, b) in plane
+    if np.all(cross > 0) or np.all(cross < 0):
+        tris = np.stack([b, a, np.full_like(a, first_new)], axis=1)
+        return c[None, :].copy(), tris
+    return np.zeros((0, 3)), ear_clip(uv, loop)
+
+
+def ear_clip(uv: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Ear-clipping of a simple polygon uv (k, 2); triangles of ids, wound opposite to the loop."""
+    area = 0.5 * np.sum(uv[:, 0] * np.roll(uv[:, 1], -1) - np.roll(uv[:, 0], -1) * uv[:, 1])
+    sgn = 1.0 if area > 0 else -1.0
+    idx = list(range(len(uv)))
+    tris = []
+    guard = 0
+    while len(idx) > 3 and guard < 10 * len(uv) ** 2:
+        guard += 1
+        k = len(idx)
+        P = uv[idx]
+        Pp, Pn = np.roll(P, 1, axis=0), np.roll(P, -1, axis=0)
+        conv = sgn * ((P[:, 0] - Pp[:, 0]) * (Pn[:, 1] - Pp[:, 1]) - (P[:, 1] - Pp[:, 1]) * (Pn[:, 0] - Pp[:, 0])) > 0
+        clipped = False
+        # prefer the ear with the largest minimum angle proxy: try convex vertices in order of area
+        for i in np.flatnonzero(conv):
+            a, b, c = Pp[i], P[i], Pn[i]
+            others = np.delete(P, [(i - 1) % k, i, (i + 1) % k], axis=0)
+            if len(others) and _points_in_triangle(others, a, b, c).any():
+                continue
+            tris.append((idx[(i - 1) % k], idx[i], idx[(i + 1) % k]))
+            del idx[i]
+            clipped = True
+            break
+        if not clipped:
+            raise InputError("cannot triangulate an open end: its rim is not a simple planar loop")
+    tris.append(tuple(idx))
+    T = ids[np.array(tris)]
+    return T[:, ::-1].copy()  # loop order (a, b) -> cap uses (b, a)
+
+
+def _points_in_triangle(P: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    def s(p, q, r):
+        return (p[:, 0] - r[0]) * (q[1] - r[1]) - (q[0] - r[0]) * (p[:, 1] - r[1])
+
+    d1, d2, d3 = s(P, a, b), s(P, b, c), s(P, c, a)
+    neg = (d1 < 0) | (d2 < 0) | (d3 < 0)
+    pos = (d1 > 0) | (d2 > 0) | (d3 > 0)
+    return ~(neg & pos)
+
+
+def _outward_normal(V: np.ndarray, Fcap: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Area-weighted normal of the (outward oriented) cap faces, unit length, aligned with n's line."""
+    s = np.cross(V[Fcap[:, 1]] - V[Fcap[:, 0]], V[Fcap[:, 2]] - V[Fcap[:, 0]]).sum(0)
+    if np.linalg.norm(s) == 0:
+        return n
+    s = s / np.linalg.norm(s)
+    return n if np.dot(n, s) > 0 else -n
+
+
+def find_flat_caps(V: np.ndarray, F: np.ndarray) -> list[Cap]:
+    """Flat, roughly circular regions of a closed surface that look like vessel end caps."""
+    Fn, A = face_normals(V, F)
+    E, he2e, count = clean.edge_table(F)
+    m = len(F)
+    fid = np.repeat(np.arange(m), 3)
+    order = np.argsort(he2e, kind="stable")
+    two = count[he2e[order]] == 2
+    pairs = fid[order[two]].reshape(-1, 2)
+    cosang = np.einsum("ij,ij->i", Fn[pairs[:, 0]], Fn[pairs[:, 1]])
+    link = pairs[cosang > np.cos(np.radians(CAP_MAX_ANGLE_DEG))]
+    g = sp.coo_matrix((np.ones(len(link)), (link[:, 0], link[:, 1])), shape=(m, m))
+    k, lab = connected_components(g, directed=False)
+    sizes = np.bincount(lab, minlength=k)
+    caps: list[Cap] = []
+    for r in np.flatnonzero(sizes >= CAP_MIN_FACES):
+        faces = np.flatnonzero(lab == r)
+        cap = _flat_region_cap(V, F, Fn, A, faces)
+        if cap is not None:
+            caps.append(cap)
+    return caps
+
+
+def _flat_region_cap(V, F, Fn, A, faces) -> Cap | None:
+    sub = F[faces]
+    try:
+        loops = boundary_loops(sub)
+    except InputError:  # region touches itself at a vertex: not a disc
+        return None
+    if len(loops) != 1:
+        return None
+    loop = loops[0]
+    s = loop_stats(V, F, loop, Fn)
+    verts = np.unique(sub)
+    if np.abs((V[verts] - s.centre) @ s.normal).max() > CAP_MAX_PLANARITY * s.radius:
+        return None
+    d = np.linalg.norm(V[loop] - s.centre, axis=1)
+    if (d.max() - d.min()) / d.mean() > CAP_MAX_RADIUS_SPREAD:
+        return None
+    ratio = A[faces].sum() / (np.pi * s.radius**2)
+    if not (CAP_AREA_RATIO[0] <= ratio <= CAP_AREA_RATIO[1]):
+        return None
+    # wall tilt: faces touching the rim that are not in the region
+    onloop = np.zeros(len(V), dtype=bool)
+    onloop[loop] = True
+    inreg = np.zeros(len(F), dtype=bool)
+    inreg[faces] = True
+    adj = np.flatnonzero((onloop[F].sum(1) >= 2) & ~inreg)
+    if len(adj) == 0 or np.abs(Fn[adj] @ s.normal).mean() > CAP_MAX_WALL_TILT:
+        return None
+    # loop of a region boundary follows the region's faces; keep as is
+    return Cap(centre=s.centre, normal=s.normal, radius=s.radius, loop=loop, faces=faces.astype(np.int64))
