@@ -1,7 +1,8 @@
 """Read a triangulated surface from STL (ASCII or binary), OBJ, PLY, VTP or VTK polydata.
 
 STL is parsed here (binary: fixed 50-byte records, checked against the file size; ASCII: the
-`vertex` lines). Other formats go through meshio; polygons are fan-triangulated.
+`vertex` lines). VTP/VTK go through VTK's own readers (polydata or unstructured grid, surface extracted
+and triangulated); OBJ/PLY through meshio, with polygons fan-triangulated.
 Every failure raises InputError with one line naming the file and the problem.
 """
 from __future__ import annotations
@@ -13,7 +14,7 @@ import numpy as np
 
 from vesselhex.errors import InputError
 
-SUPPORTED = (".stl", ".obj", ".ply", ".vtp", ".vtk", ".vtu")
+SUPPORTED = (".stl", ".obj", ".ply", ".vtp", ".vtk")
 
 _STL_RECORD = np.dtype(
     [("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")]
@@ -43,6 +44,8 @@ def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"{p}: file is empty")
     if ext == ".stl":
         V, F = _read_stl(p)
+    elif ext in (".vtp", ".vtk"):
+        V, F = _read_vtk(p)
     else:
         V, F = _read_meshio(p)
     _check(p, V, F)
@@ -129,3 +132,60 @@ def _read_meshio(p: Path) -> tuple[np.ndarray, np.ndarray]:
     if not tris:
         raise InputError(f"{p}: no triangles or polygons in file")
     return V, np.vstack(tris)
+
+
+def _read_vtk(p: Path) -> tuple[np.ndarray, np.ndarray]:
+    import vtk
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    if p.suffix.lower() == ".vtp":
+        reader = vtk.vtkXMLPolyDataReader()
+    else:
+        reader = vtk.vtkGenericDataObjectReader()
+    reader.SetFileName(str(p))
+    err = _VtkErrors()
+    reader.AddObserver("ErrorEvent", err)
+    reader.GetExecutive().AddObserver("ErrorEvent", err)
+    shown = vtk.vtkObject.GetGlobalWarningDisplay()
+    vtk.vtkObject.GlobalWarningDisplayOff()  # the one-line InputError below replaces VTK's log
+    try:
+        reader.Update()
+    finally:
+        vtk.vtkObject.SetGlobalWarningDisplay(shown)
+    data = reader.GetOutputDataObject(0)
+    if err.message or data is None:
+        raise InputError(f"{p}: cannot read VTK file ({err.message or 'no data'})")
+    if not isinstance(data, vtk.vtkPolyData):
+        if isinstance(data, vtk.vtkDataSet) and data.GetNumberOfCells():
+            cell_dims = {data.GetCell(i).GetCellDimension() for i in range(min(data.GetNumberOfCells(), 1000))}
+            if 3 in cell_dims:
+                raise InputError(f"{p}: not a triangle surface (contains volume cells)")
+            geo = vtk.vtkGeometryFilter()
+            geo.SetInputData(data)
+            geo.Update()
+            data = geo.GetOutput()
+        else:
+            raise InputError(f"{p}: no triangles or polygons in file")
+    if data.GetNumberOfPolys() == 0 and data.GetNumberOfStrips() == 0:
+        raise InputError(f"{p}: no triangles or polygons in file")
+    tri = vtk.vtkTriangleFilter()
+    tri.SetInputData(data)
+    tri.PassVertsOff()
+    tri.PassLinesOff()
+    tri.Update()
+    out = tri.GetOutput()
+    V = vtk_to_numpy(out.GetPoints().GetData()).astype(np.float64)
+    conn = vtk_to_numpy(out.GetPolys().GetConnectivityArray()).astype(np.int64)
+    offs = vtk_to_numpy(out.GetPolys().GetOffsetsArray())
+    if not np.all(np.diff(offs) == 3):
+        raise InputError(f"{p}: polygons could not be triangulated")
+    return V, conn.reshape(-1, 3)
+
+
+class _VtkErrors:
+    def __init__(self) -> None:
+        self.message = ""
+
+    def __call__(self, obj, event, calldata=None) -> None:
+        if not self.message:
+            self.message = "VTK reader error"
