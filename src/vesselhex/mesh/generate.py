@@ -1,0 +1,313 @@
+"""Mesh generation from a block structure and an implicit surface (the paper's Section 2, last part).
+
+Order of work: vertices (wall vertices projected once) -> edge nodes (straight, or for wall edges
+order-elevated: midpoint projected, nodes placed on the quadratic through the ends and the projected
+midpoint, then projected; rim edges stay in their cap plane) -> face nodes (Coons patch; wall faces'
+interior nodes projected) -> block interiors (hex transfinite interpolation) -> connectivity.
+Every node is created once, by topology (vesselhex.mesh.topology).
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+
+from vesselhex.blocks.structure import FACE_INTERIOR, BlockStructure
+from vesselhex.errors import MeshingError, OptionError
+from vesselhex.implicit.base import ImplicitSurface
+from vesselhex.mesh.distribution import Distribution, EdgeDistributions, edge_parameters
+from vesselhex.mesh.hexmesh import HexMesh
+from vesselhex.mesh.tfi import edge_linear, edge_quadratic, hex_interior, quad_coons, quad_parameters
+from vesselhex.mesh.topology import (
+    FACE_AXIS,
+    FACE_INWARD,
+    FACE_SIDE,
+    Topology,
+    _ids,
+    block_node_ids,
+    build_topology,
+)
+
+ProgressFn = Callable[[str, float], None]
+
+CHUNK_NODES = 2_000_000  # block nodes per chunk (bounds the float temporaries to ~100 MB)
+PHASES = ("topology", "edges", "faces", "projection", "interiors", "connectivity")
+
+
+def generate_mesh(
+    blocks: BlockStructure,
+    surface: ImplicitSurface | None,
+    order: int = 1,
+    n_el: int = 1,
+    distribution: Distribution | EdgeDistributions | None = None,
+    tol: float = 1e-9,
+    progress: ProgressFn | None = None,
+) -> HexMesh:
+    """Fill every block with n_el^3 Lagrange hexahedra of order `order`.
+
+    blocks:       the block structure (wall vertices on `surface`, within tolerance).
+    surface:      implicit wall surface; may be None only when no block face is tagged wall.
+    distribution: node distribution along block edges (default uniform), one for all edges or a
+                  per-edge choice (EdgeDistributions).
+    tol:          projection tolerance relative to the local radius (blocks.vertex_scale).
+    progress:     optional callback progress(phase, fraction in [0, 1]); phases are PHASES.
+    Returns a HexMesh (tensor-lexicographic nodes), boundary quads for every wall / cap block face,
+    oriented outward. Raises MeshingError for a non-conforming structure or failed projections.
+    """
+    if int(order) != order or order < 1:
+        raise OptionError(f"mesh order must be an integer >= 1, got {order}")
+    if int(n_el) != n_el or n_el < 1:
+        raise OptionError(f"elements per block edge must be an integer >= 1, got {n_el}")
+    if not (np.isfinite(tol) and tol > 0):
+        raise OptionError(f"projection tolerance must be positive, got {tol}")
+    order, n_el = int(order), int(n_el)
+    report = progress or (lambda phase, fraction: None)
+
+    report("topology", 0.0)
+    topo = build_topology(blocks)
+    n = n_el * order + 1
+    lay = topo.layout(n)
+    verts = np.asarray(blocks.vertices, dtype=np.float64)
+    vscale = np.asarray(blocks.vertex_scale, dtype=np.float64)
+    if vscale.shape != (verts.shape[0],) or not np.all(np.isfinite(vscale[topo.vertex_ids])) or np.any(
+        vscale[topo.vertex_ids] <= 0
+    ):
+        raise MeshingError("vertex_scale must give a positive, finite radius for every block vertex")
+    cap_normal = np.asarray(blocks.cap_normal, dtype=np.float64).reshape(-1, 3)
+    cap_normal = cap_normal / np.maximum(np.linalg.norm(cap_normal, axis=1, keepdims=True), 1e-300)
+    if surface is None and np.any(topo.face_wall):
+        raise OptionError("the block structure has wall faces but no surface was given")
+    proj = _Projector(surface, tol, topo)
+    report("topology", 1.0)
+
+    points = np.empty((lay.n_nodes, 3), dtype=np.float64)
+
+    # --- vertices and edges
+    report("edges", 0.0)
+    verts = verts.copy()
+    wv = np.flatnonzero(topo.vertex_wall)
+    if wv.size:
+        verts[wv] = proj.project(verts[wv], vscale[wv], topo.vertex_cap[wv], cap_normal, "vertices",
+                                 _vertex_blocks(topo, wv))
+    points[: topo.n_used_vertices] = verts[topo.vertex_ids]
+
+    tpar = edge_parameters(distribution, topo, blocks, n_el, order)  # (ne, n), canonical direction
+    e0, e1 = topo.edges[:, 0], topo.edges[:, 1]
+    x0, x1 = verts[e0], verts[e1]
+    epts = edge_linear(x0, x1, tpar)
+    escale = vscale[e0][:, None] * (1.0 - tpar) + vscale[e1][:, None] * tpar
+    we = np.flatnonzero(topo.edge_wall)
+    if we.size and n > 2:
+        cap = topo.edge_cap[we]
+        where = lambda bad: _edge_blocks(topo, we[bad])  # noqa: E731
+        mid = proj.project(0.5 * (x0[we] + x1[we]), 0.5 * (vscale[e0[we]] + vscale[e1[we]]), cap,
+                           cap_normal, "wall edge midpoints", where)
+        curve = edge_quadratic(x0[we], mid, x1[we], tpar[we])  # (nw, n, 3)
+        inner = curve[:, 1:-1].reshape(-1, 3)
+        m = n - 2
+        rep = np.repeat(np.arange(we.size), m)
+        inner = proj.project(inner, escale[we, 1:-1].ravel(), cap[rep], cap_normal, "wall edge nodes",
+                             lambda bad: _edge_blocks(topo, we[rep[bad]]))
+        curve[:, 1:-1] = inner.reshape(we.size, m, 3)
+        epts[we] = curve
+    points[lay.edge_base: lay.face_base] = epts[:, 1:-1].reshape(-1, 3)
+    report("edges", 1.0)
+
+    # --- faces
+    if n > 2:
+        _faces(topo, lay, epts, tpar, points, report)
+        _project_wall_faces(topo, lay, vscale, epts, tpar, points, proj, report)
+
+    # --- block interiors and connectivity
+    _interiors(topo, n, tpar, points, report)
+    cells, cell_block, bfaces, bface_tag = _connectivity(topo, blocks, n, order, n_el, report)
+    return HexMesh(
+        points=points,
+        cells=cells,
+        order=order,
+        cell_block=cell_block,
+        bfaces=bfaces,
+        bface_tag=bface_tag,
+        tag_names=blocks.tag_names(),
+    )
+
+
+class _Projector:
+    """Calls surface.project in groups (with / without a cap plane) and raises on failure."""
+
+    def __init__(self, surface: ImplicitSurface | None, tol: float, topo: Topology) -> None:
+        self.surface = surface
+        self.tol = tol
+        self.topo = topo
+        self.seconds = 0.0
+
+    def project(self, x, scale, cap, cap_normal, what, where) -> np.ndarray:
+        """x (k, 3), scale (k,), cap (k,) cap index or -1 (rim: stay in that cap's plane).
+        where: callable(bad mask) -> block ids, or an array of block ids per point."""
+        t0 = time.perf_counter()
+        out = np.empty_like(x)
+        ok = np.ones(x.shape[0], dtype=bool)
+        res = np.zeros(x.shape[0])
+        for in_plane in (False, True):
+            sel = np.flatnonzero((cap >= 0) == in_plane)
+            if sel.size == 0:
+                continue
+            normals = cap_normal[cap[sel]] if in_plane else None
+            p = self.surface.project(x[sel], scale=scale[sel], plane_normal=normals, tol=self.tol)
+            pts = np.asarray(p.points, dtype=np.float64)
+            out[sel] = pts
+            good = np.asarray(p.converged, dtype=bool) & np.all(np.isfinite(pts), axis=1)
+            ok[sel] = good
+            res[sel] = np.asarray(p.residual, dtype=np.float64) / scale[sel]
+        self.seconds += time.perf_counter() - t0
+        if not ok.all():
+            bad = ~ok
+            blocks = where(bad) if callable(where) else np.asarray(where)[bad]
+            worst = np.nanmax(np.where(bad, res, -np.inf))
+            raise MeshingError(
+                f"projection onto the surface did not converge for {int(bad.sum())} of {bad.size} {what} "
+                f"(worst residual {worst:.3g} x local radius) in blocks {_ids(blocks)}"
+            )
+        return out
+
+
+def _vertex_blocks(topo: Topology, verts: np.ndarray) -> Callable:
+    def where(bad: np.ndarray) -> np.ndarray:
+        return np.flatnonzero(np.isin(topo.block_corners, verts[bad]).any(axis=1))
+
+    return where
+
+
+def _edge_blocks(topo: Topology, edges: np.ndarray) -> np.ndarray:
+    return np.flatnonzero(np.isin(topo.block_edges, edges).any(axis=1))
+
+
+def _face_edges(topo: Topology, epts: np.ndarray, tpar: np.ndarray, fs: np.ndarray):
+    """Boundary curves (nfc, 4, n, 3) and parameters (nfc, 4, n) of faces fs in canonical frame."""
+    ge = topo.face_edges[fs]
+    flip = topo.face_edge_flip[fs]
+    ex = epts[ge]
+    et = tpar[ge]
+    ex = np.where(flip[:, :, None, None], ex[:, :, ::-1], ex)
+    et = np.where(flip[:, :, None], 1.0 - et[:, :, ::-1], et)
+    return ex, et
+
+
+def _faces(topo, lay, epts, tpar, points, report) -> None:
+    """Face interior nodes by the Coons patch (canonical frame, I fastest in the node range)."""
+    report("faces", 0.0)
+    n = lay.n_edge
+    m = n - 2
+    nf = topo.n_faces
+    chunk = max(1, CHUNK_NODES // (n * n))
+    for f0 in range(0, nf, chunk):
+        fs = np.arange(f0, min(nf, f0 + chunk))
+        ex, et = _face_edges(topo, epts, tpar, fs)
+        r, s = quad_parameters(et[:, 0], et[:, 2], et[:, 3], et[:, 1])
+        fx = quad_coons(ex, r, s)  # (nfc, n, n, 3) [f, I, J]
+        start = lay.face_base + f0 * m * m
+        points[start: start + fs.size * m * m] = fx[:, 1:-1, 1:-1].transpose(0, 2, 1, 3).reshape(-1, 3)
+        report("faces", min(1.0, (f0 + fs.size) / nf))
+    report("faces", 1.0)
+
+
+def _project_wall_faces(topo, lay, vscale, epts, tpar, points, proj, report) -> None:
+    """Project the interior nodes of every wall face onto the surface (in place in points)."""
+    report("projection", 0.0)
+    n = lay.n_edge
+    m = n - 2
+    wall = np.flatnonzero(topo.face_wall)
+    chunk = max(1, CHUNK_NODES // (n * n))
+    for w0 in range(0, wall.size, chunk):
+        fs = wall[w0: w0 + chunk]
+        _, et = _face_edges(topo, epts, tpar, fs)
+        r, s = quad_parameters(et[:, 0], et[:, 2], et[:, 3], et[:, 1])
+        # node range order is [f, J, I]
+        rr = r[:, 1:-1, 1:-1].transpose(0, 2, 1)
+        ss = s[:, 1:-1, 1:-1].transpose(0, 2, 1)
+        c = vscale[topo.faces[fs]][:, :, None, None]  # (nfc, 4, 1, 1) canonical corners
+        sc = ((1 - rr) * (1 - ss) * c[:, 0] + rr * (1 - ss) * c[:, 1] + rr * ss * c[:, 2]
+              + (1 - rr) * ss * c[:, 3])
+        idx = (lay.face_base + fs[:, None] * m * m + np.arange(m * m)[None, :]).ravel()
+        owner = np.repeat(topo.face_blocks[fs, 0], m * m)
+        points[idx] = proj.project(points[idx], sc.ravel(), np.full(idx.size, -1), np.zeros((0, 3)),
+                                   "wall face nodes", owner)
+        report("projection", min(1.0, (w0 + fs.size) / wall.size))
+    report("projection", 1.0)
+
+
+def _block_axis_params(topo: Topology, tpar: np.ndarray, sel: np.ndarray) -> list[np.ndarray]:
+    """[r, s, t], each (nbc, n): mean of the four parallel edges' parameters in local direction."""
+    out = []
+    for axis in range(3):
+        acc = 0.0
+        for e in range(4 * axis, 4 * axis + 4):
+            t = tpar[topo.block_edges[sel, e]]
+            acc = acc + np.where(topo.block_edge_flip[sel, e][:, None], 1.0 - t[:, ::-1], t)
+        out.append(acc / 4.0)
+    return out
+
+
+def _interiors(topo, n, tpar, points, report) -> None:
+    """Block interior nodes by hex transfinite interpolation, chunked over blocks."""
+    report("interiors", 0.0)
+    m = n - 2
+    nb = topo.n_blocks
+    lay = topo.layout(n)
+    if m > 0:
+        chunk = max(1, CHUNK_NODES // n**3)
+        for b0 in range(0, nb, chunk):
+            sel = np.arange(b0, min(nb, b0 + chunk))
+            ids = block_node_ids(topo, n, sel)
+            faces = []
+            for f in range(6):
+                idx = [slice(None)] * 4
+                idx[1 + FACE_AXIS[f]] = 0 if FACE_SIDE[f] == 0 else n - 1
+                faces.append(points[ids[tuple(idx)]])
+            r, s, t = _block_axis_params(topo, tpar, sel)
+            x = hex_interior(faces, r, s, t)
+            start = lay.block_base + b0 * m**3
+            points[start: start + sel.size * m**3] = x.transpose(0, 3, 2, 1, 4).reshape(-1, 3)
+            report("interiors", min(1.0, (b0 + sel.size) / nb))
+    report("interiors", 1.0)
+
+
+def _connectivity(topo, blocks, n, p, n_el, report):
+    """Cells (nb*n_el^3, (p+1)^3) and outward boundary quads of every tagged block face."""
+    report("connectivity", 0.0)
+    nb = topo.n_blocks
+    tags = np.asarray(blocks.face_tags)
+    q = np.arange(p + 1)
+    e = np.arange(n_el) * p
+    # cell dims (ek, ej, ei, c, b, a) -> node (i, j, k) = (ei*p + a, ej*p + b, ek*p + c)
+    I = (e[None, None, :, None, None, None] + q[None, None, None, None, None, :])
+    J = (e[None, :, None, None, None, None] + q[None, None, None, None, :, None])
+    K = (e[:, None, None, None, None, None] + q[None, None, None, :, None, None])
+    # quad dims (eb, ea, qb, qa) -> face node (a, b)
+    QA = e[None, :, None, None] + q[None, None, None, :]
+    QB = e[:, None, None, None] + q[None, None, :, None]
+    cells, bfaces, btags = [], [], []
+    chunk = max(1, CHUNK_NODES // n**3)
+    for b0 in range(0, nb, chunk):
+        sel = np.arange(b0, min(nb, b0 + chunk))
+        ids = block_node_ids(topo, n, sel)
+        cells.append(ids[:, I, J, K].reshape(sel.size * n_el**3, (p + 1) ** 3))
+        for f in range(6):
+            bsel = np.flatnonzero(tags[sel, f] != FACE_INTERIOR)
+            if bsel.size == 0:
+                continue
+            idx: list = [bsel, slice(None), slice(None), slice(None)]
+            idx[1 + FACE_AXIS[f]] = 0 if FACE_SIDE[f] == 0 else n - 1
+            fa = ids[tuple(idx)]  # (nsel, n, n) indexed [a, b] (remaining axes in order)
+            if FACE_INWARD[f]:
+                fa = fa.transpose(0, 2, 1)
+            bfaces.append(fa[:, QA, QB].reshape(bsel.size * n_el**2, (p + 1) ** 2))
+            btags.append(np.repeat(tags[sel[bsel], f].astype(np.int32), n_el**2))
+        report("connectivity", min(1.0, (b0 + sel.size) / nb))
+    dtype = topo.layout(n).dtype
+    cell_block = np.repeat(np.arange(nb, dtype=np.int32), n_el**3)
+    bf = np.concatenate(bfaces) if bfaces else np.zeros((0, (p + 1) ** 2), dtype=dtype)
+    bt = np.concatenate(btags) if btags else np.zeros(0, dtype=np.int32)
+    report("connectivity", 1.0)
+    return np.concatenate(cells).astype(dtype, copy=False), cell_block, bf.astype(dtype, copy=False), bt
