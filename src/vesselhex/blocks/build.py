@@ -1,0 +1,529 @@
+"""Block structure of a vessel tree from its skeleton and implicit surface.
+
+Construction (../shared/BLOCKS.md, paper section 2):
+- the tree is split into branches (chains between terminals and junctions);
+- along each branch, cross-sections (the O-grid of template.py) sit in bisecting planes at the
+  skeleton points, perpendicular to the segment at subdivision points and terminals; their
+  reference direction is carried with minimal twist (rotation-minimising frames), and the
+  mismatch between two junctions is spread along the branch modulo 90 deg;
+- at a bifurcation X the reference line X + t d, d = u1 x u2 + u2 x u3 + u3 x u1 (unit
+  directions u_i), runs from wall to wall; each branch's first section (pushed out along the branch
+  until its cross-section is a clean single lumen) has a diameter parallel to d; between branches
+  that follow each other around d lies a half-tube of two 6-block layers whose middle half-section
+  stands on the reference line: 36 blocks per bifurcation;
+- wall vertices are found by casting rays in the section plane onto the implicit surface, so every
+  wall vertex lies on the surface and each section stays planar.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from vesselhex.blocks import template as T
+from vesselhex.blocks.checks import corner_jacobians, tag_faces
+from vesselhex.blocks.frames import (any_perpendicular, reduce_quarter, rotate_about, rotation_minimising,
+                                     signed_angle)
+from vesselhex.blocks.structure import BlockStructure
+from vesselhex.errors import MeshingError, OptionError
+from vesselhex.implicit.projection import ray_to_surface
+from vesselhex.skeleton.graph import Skeleton
+
+
+@dataclass
+class BlockOptions:
+    """Parameters of the block structure (lengths in local vessel radii).
+
+    spacing:     largest distance between consecutive cross-sections.
+    clean_ratio: a junction's first section is placed where every wall ray of the section is within
+                 [1/clean_ratio, clean_ratio] x the radius (a single, round lumen).
+    margin:      extra distance added beyond that clean position.
+    min_gap:     smallest distance between consecutive sections.
+    inlet:       skeleton point id of the inlet terminal (default: the terminal of largest radius,
+                 or the one named "inlet" in the skeleton).
+    """
+
+    spacing: float = 1.0
+    clean_ratio: float = 1.3
+    margin: float = 0.25
+    min_gap: float = 0.35
+    inlet: int | None = None
+
+    def check(self) -> None:
+        if not self.spacing > 0.05:
+            raise OptionError(f"spacing must be > 0.05 radii, got {self.spacing}")
+        if not self.clean_ratio > 1.0:
+            raise OptionError(f"clean_ratio must be > 1, got {self.clean_ratio}")
+        if self.margin < 0 or self.min_gap <= 0:
+            raise OptionError("margin must be >= 0 and min_gap > 0")
+
+
+# ----------------------------------------------------------------------------- polylines
+class Polyline:
+    """A branch's polyline with arc length, radius and tangent lookup."""
+
+    def __init__(self, points: np.ndarray, radii: np.ndarray):
+        self.p = points
+        self.r = radii
+        seg = np.diff(points, axis=0)
+        self.len = np.linalg.norm(seg, axis=1)
+        self.dir = seg / self.len[:, None]
+        self.s = np.concatenate([[0.0], np.cumsum(self.len)])
+        self.length = float(self.s[-1])
+
+    def at(self, t: np.ndarray):
+        """Positions (k,3), radii (k,), segment tangents (k,3) at arc lengths t (k,)."""
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.length)
+        j = np.clip(np.searchsorted(self.s, t, side="right") - 1, 0, len(self.len) - 1)
+        w = ((t - self.s[j]) / self.len[j])[:, None]
+        pos = self.p[j] * (1 - w) + self.p[j + 1] * w
+        rad = self.r[j] * (1 - w[:, 0]) + self.r[j + 1] * w[:, 0]
+        return pos, rad, self.dir[j]
+
+
+def branch_paths(sk: Skeleton) -> list[np.ndarray]:
+    """Chains of point ids between key points (terminals and junctions), each starting at a key point."""
+    deg = sk.degree()
+    nbrs = sk.neighbours()
+    key = deg != 2
+    seen: set[tuple[int, int]] = set()
+    paths = []
+    for k in np.flatnonzero(key):
+        for nb in nbrs[k]:
+            e = (min(k, nb), max(k, nb))
+            if e in seen:
+                continue
+            seen.add(e)
+            path = [int(k), int(nb)]
+            prev, cur = int(k), int(nb)
+            while not key[cur]:
+                a, b = nbrs[cur]
+                nxt = int(b if a == prev else a)
+                seen.add((min(cur, nxt), max(cur, nxt)))
+                path.append(nxt)
+                prev, cur = cur, nxt
+            paths.append(np.array(path))
+    return paths
+
+
+# ----------------------------------------------------------------------------- rays
+def _rays(surface, origins, dirs, tmax):
+    t, hit = ray_to_surface(surface, origins, dirs, tmax)
+    return np.asarray(t, dtype=float), np.asarray(hit, dtype=bool)
+
+
+def _plane_dirs(e1: np.ndarray, e2: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(k, a, 3) in-plane directions at the given angles for frames e1, e2 (k, 3)."""
+    c, s = np.cos(angles), np.sin(angles)
+    return e1[:, None, :] * c[None, :, None] + e2[:, None, :] * s[None, :, None]
+
+
+def _wall_points(surface, centre, dirs, radius, normal):
+    """Wall points along in-plane rays (k, a, 3) from centres (k, 3); falls back to a projection
+    within the section plane from the nominal circle where a ray misses or is far off."""
+    k, a, _ = dirs.shape
+    o = np.repeat(centre, a, axis=0)
+    d = dirs.reshape(-1, 3)
+    r = np.repeat(radius, a)
+    t, hit = _rays(surface, o, d, 2.5 * r)
+    ok = hit & (t > 0.4 * r) & (t < 2.5 * r)
+    pts = o + d * np.where(ok, t, r)[:, None]
+    if not ok.all():
+        bad = ~ok
+        proj = surface.project(pts[bad], scale=r[bad], plane_normal=np.repeat(normal, a, axis=0)[bad])
+        pts[bad] = proj.points
+        if not np.all(proj.converged):
+            raise MeshingError(f"{int((~proj.converged).sum())} cross-section wall point(s) could not be placed "
+                               f"on the surface (near {np.round(proj.points[~proj.converged][0], 3).tolist()})")
+    return pts.reshape(k, a, 3)
+
+
+# ----------------------------------------------------------------------------- main
+def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = None) -> BlockStructure:
+    """Build the block structure of a (validated) skeleton tree fitted to an implicit surface."""
+    opt = options or BlockOptions()
+    opt.check()
+    sk = skeleton
+    P, R = sk.points, sk.radii
+    deg = sk.degree()
+    nbrs = sk.neighbours()
+    if np.any(deg > 3):
+        raise OptionError("only bifurcations (degree <= 3) are supported")
+    paths = branch_paths(sk)
+    lines = [Polyline(P[p], R[p]) for p in paths]
+    junctions = np.flatnonzero(deg == 3)
+    jindex = {int(j): k for k, j in enumerate(junctions)}
+
+    # --- junction frames: reference direction d and the angular order of the branches around it
+    jinfo = []
+    for j in junctions:
+        u = P[nbrs[j]] - P[j]
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        d = np.cross(u[0], u[1]) + np.cross(u[1], u[2]) + np.cross(u[2], u[0])
+        if np.linalg.norm(d) < 1e-6:  # three (nearly) coplanar-through-X directions: any normal
+            d = np.cross(u[0], u[1]) if np.linalg.norm(np.cross(u[0], u[1])) > 1e-6 else any_perpendicular(u[0])
+        d /= np.linalg.norm(d)
+        w = u - (u @ d)[:, None] * d
+        w /= np.linalg.norm(w, axis=1, keepdims=True)
+        b2 = np.cross(d, w[0])
+        ang = np.arctan2(w @ b2, w @ w[0]) % (2 * np.pi)
+        jinfo.append(dict(point=int(j), X=P[j].copy(), d=d, nbrs=np.asarray(nbrs[j]), u=u, order=np.argsort(ang),
+                          ang=ang, branch_end={}))
+    # branch ends at junctions: (branch, end) with end 0 = start of path, 1 = end of path
+    for b, path in enumerate(paths):
+        for end, (pt, nxt) in enumerate(((path[0], path[1]), (path[-1], path[-2]))):
+            if deg[pt] == 3:
+                info = jinfo[jindex[int(pt)]]
+                slot = int(np.flatnonzero(info["nbrs"] == nxt)[0])
+                info["branch_end"][slot] = (b, end)
+
+    # --- clearance: distance from each junction to its branches' first sections
+    clear = _junction_clearances(surface, lines, paths, jinfo, deg, opt)
+
+    # --- sections along every branch
+    sec_pos, sec_nrm, sec_rad, sec_branch = [], [], [], []
+    branch_secs = []
+    end_section = {}  # (branch, end) -> global section id
+    for b, (path, pl) in enumerate(zip(paths, lines)):
+        d0 = clear.get((b, 0))
+        d1 = clear.get((b, 1))
+        s_list, n_list, serve = _place_sections(pl, d0, d1, opt)
+        pos, rad, _ = pl.at(np.asarray(s_list))
+        base = len(sec_pos)
+        sec_pos.extend(pos)
+        sec_rad.extend(rad)
+        sec_nrm.extend(n_list)
+        sec_branch.extend([b] * len(s_list))
+        ids = np.arange(base, base + len(s_list))
+        branch_secs.append((ids, np.asarray(s_list)))
+        end_section[(b, 0)] = int(ids[0])
+        end_section[(b, 1)] = int(ids[-1])
+    sec_pos = np.asarray(sec_pos)
+    sec_nrm = np.asarray(sec_nrm)
+    sec_rad = np.asarray(sec_rad)
+    ns = len(sec_pos)
+
+    # --- required axes at junction ends: d projected into the section plane
+    required: dict[tuple[int, int], np.ndarray] = {}
+    for info in jinfo:
+        for slot, (b, end) in info["branch_end"].items():
+            n = sec_nrm[end_section[(b, end)]]
+            e = info["d"] - (info["d"] @ n) * n
+            required[(b, end)] = e / np.linalg.norm(e)
+
+    # --- frames along branches
+    sec_e1 = np.zeros((ns, 3))
+    for b, (ids, s) in enumerate(branch_secs):
+        sec_e1[ids] = _branch_frames(sec_pos[ids], sec_nrm[ids], s, required.get((b, 0)), required.get((b, 1)))
+    sec_e2 = np.cross(sec_nrm, sec_e1)
+
+    # --- section vertices
+    walls = _wall_points(surface, sec_pos, _plane_dirs(sec_e1, sec_e2, T.WALL_ANGLES), sec_rad, sec_nrm)
+    sec_v = np.empty((ns, T.N_SECTION, 3))
+    sec_v[:, 9:] = walls
+    sec_v[:, T.inner_id(0, 0)] = sec_pos
+    for k in range(9):
+        if k == T.inner_id(0, 0):
+            continue
+        wid, f = int(T.INNER_RAY[k, 0]), T.INNER_RAY[k, 1]
+        sec_v[:, k] = sec_pos + f * (sec_v[:, wid] - sec_pos)
+    vertices = [sec_v.reshape(-1, 3)]
+    scale = [np.repeat(sec_rad, T.N_SECTION)]
+    sec_vid = np.arange(ns * T.N_SECTION).reshape(ns, T.N_SECTION)
+    nv = ns * T.N_SECTION
+
+    # --- branch blocks
+    hexes, hbranch = [], []
+    for b, (ids, _) in enumerate(branch_secs):
+        if len(ids) < 2:
+            continue
+        a, c = sec_vid[ids[:-1]], sec_vid[ids[1:]]
+        h = np.concatenate([a[:, T.SECTION_QUADS], c[:, T.SECTION_QUADS]], axis=2).reshape(-1, 8)
+        hexes.append(h)
+        hbranch.append(np.full(len(h), b))
+
+    # --- junction blocks
+    for jn, info in enumerate(jinfo):
+        jv, jh = _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2,
+                                  sec_rad, R, nv)
+        vertices.append(jv)
+        scale.append(np.full(len(jv), float(R[info["point"]])))
+        nv += len(jv)
+        hexes.append(jh)
+        hbranch.append(np.full(len(jh), -(jn + 1)))
+
+    V = np.concatenate(vertices)
+    H = np.concatenate(hexes).astype(np.int64)
+    hb = np.concatenate(hbranch).astype(np.int32)
+    H = _orient(V, H)
+
+    # --- caps
+    terms = np.flatnonzero(deg == 1)
+    cap_sections = []
+    for b, path in enumerate(paths):
+        for end in (0, 1):
+            pt = path[0] if end == 0 else path[-1]
+            if deg[pt] == 1:
+                cap_sections.append((int(pt), end_section[(b, end)], end))
+    cap_sections.sort()
+    names = _cap_names(sk, [c[0] for c in cap_sections], opt.inlet)
+    cap_centre = np.array([sec_pos[s] for _, s, _ in cap_sections])
+    cap_normal = np.array([sec_nrm[s] * (1.0 if end == 1 else -1.0) for _, s, end in cap_sections])
+    cap_radius = np.array([sec_rad[s] for _, s, _ in cap_sections])
+    vertex_cap = np.full(len(V), -1, dtype=np.int64)
+    for k, (_, s, _) in enumerate(cap_sections):
+        vertex_cap[sec_vid[s]] = k
+    face_tags = tag_faces(H, vertex_cap)
+    assert len(terms) == len(cap_sections)
+    return BlockStructure(vertices=V, hexes=H, face_tags=face_tags, vertex_scale=np.concatenate(scale),
+                          block_branch=hb, cap_centre=cap_centre, cap_normal=cap_normal,
+                          cap_radius=cap_radius, cap_names=names)
+
+
+def _cap_names(sk: Skeleton, term_points: list[int], inlet: int | None) -> list[str]:
+    named = {int(k): v for k, v in sk.names.items()}
+    if inlet is None:
+        inlet = next((k for k, v in named.items() if v == "inlet"), None)
+    if inlet is None:
+        inlet = max(term_points, key=lambda p: (sk.radii[p], -p))
+    if inlet not in term_points:
+        raise OptionError(f"inlet point {inlet} is not a terminal of the skeleton (terminals: {term_points})")
+    names, k = [], 0
+    for p in term_points:
+        if p == inlet:
+            names.append("inlet")
+        else:
+            k += 1
+            names.append(named.get(p, f"outlet_{k}"))
+    return names
+
+
+def _place_sections(pl: Polyline, d0: float | None, d1: float | None, opt: BlockOptions):
+    """Arc-length positions and plane normals of a branch's sections.
+
+    d0, d1: distance of the junction's first section from the start / end (None: terminal end).
+    """
+    L = pl.length
+    s_list: list[float] = []
+    n_list: list[np.ndarray] = []
+    # candidates: interior skeleton points (bisecting planes) and subdivisions of long segments
+    cand_s, cand_n = [], []
+    for j in range(1, len(pl.p) - 1):
+        n = pl.dir[j - 1] + pl.dir[j]
+        cand_s.append(pl.s[j])
+        cand_n.append(n / np.linalg.norm(n))
+    for j, seg_len in enumerate(pl.len):
+        r_mean = 0.5 * (pl.r[j] + pl.r[j + 1])
+        m = int(np.ceil(seg_len / (opt.spacing * r_mean) - 1e-9))
+        for q in range(1, m):
+            cand_s.append(pl.s[j] + q * seg_len / m)
+            cand_n.append(pl.dir[j])
+    order = np.argsort(cand_s)
+    cand_s = [cand_s[i] for i in order]
+    cand_n = [cand_n[i] for i in order]
+    _, r_at, _ = pl.at(np.asarray(cand_s)) if cand_s else (None, np.zeros(0), None)
+
+    lo = d0 if d0 is not None else 0.0
+    hi = L - d1 if d1 is not None else L
+    r0 = float(pl.r[0])
+    r1 = float(pl.r[-1])
+    gap0 = opt.min_gap * r0
+    gap1 = opt.min_gap * r1
+    if d0 is not None and d1 is not None and lo + 0.5 * (gap0 + gap1) > hi:
+        # two junctions closer than their clearances: one shared section
+        s = L * d0 / (d0 + d1)
+        return [s], [pl.at(np.array([s]))[2][0]], None
+    if d0 is not None and d1 is None and hi - lo < gap1:
+        lo = L  # the terminal section is the junction's first section
+    if d1 is not None and d0 is None and hi - lo < gap0:
+        hi = 0.0
+    if d0 is None:
+        s_list.append(0.0)
+        n_list.append(pl.dir[0])
+    elif lo < L:
+        s_list.append(lo)
+        n_list.append(pl.at(np.array([lo]))[2][0])
+    for s, n, r in zip(cand_s, cand_n, r_at):
+        g = opt.min_gap * r
+        if s > (s_list[-1] if s_list else -np.inf) + g and s < (hi if d1 is not None else L) - g:
+            s_list.append(s)
+            n_list.append(n)
+    if d1 is None:
+        if not s_list or L - s_list[-1] > 1e-9 * L:
+            s_list.append(L)
+            n_list.append(pl.dir[-1])
+    elif hi > 0.0:
+        s_list.append(hi)
+        n_list.append(pl.at(np.array([hi]))[2][0])
+    return s_list, n_list, None
+
+
+def _branch_frames(pos, nrm, s, a0, a1) -> np.ndarray:
+    """Reference directions e1 (k, 3) along a branch's sections; a0 / a1 the required axes at the
+    start / end (None where free). The template's 90-deg symmetry absorbs most of the mismatch; the
+    rest is spread linearly in arc length."""
+    k = len(pos)
+    if k == 1:
+        if a0 is not None and a1 is not None:
+            phi = reduce_quarter(signed_angle(a0, a1, nrm[0]))
+            return rotate_about(a0[None], nrm[:1], np.array([0.5 * phi]))
+        a = a0 if a0 is not None else (a1 if a1 is not None else any_perpendicular(nrm[0]))
+        return a[None]
+    if a0 is None and a1 is not None:
+        return _branch_frames(pos[::-1], nrm[::-1], s[-1] - s[::-1], a1, None)[::-1]
+    r0 = a0 if a0 is not None else any_perpendicular(nrm[0])
+    e1 = rotation_minimising(pos, nrm, r0)
+    if a1 is not None:
+        phi = reduce_quarter(signed_angle(e1[-1], a1, nrm[-1]))
+        frac = (s - s[0]) / max(s[-1] - s[0], 1e-300)
+        e1 = rotate_about(e1, nrm, phi * frac)
+    return e1
+
+
+def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
+    """Distance from each junction along each of its branches to the branch's first section."""
+    out = {}
+    queries = []  # (key, pl, reversed, t candidates)
+    for info in jinfo:
+        u = info["u"]
+        for slot, (b, end) in info["branch_end"].items():
+            pl = lines[b]
+            r_i = float(pl.r[1] if end == 0 else pl.r[-2])
+            geo = 0.0
+            for other, (b2, end2) in info["branch_end"].items():
+                if other == slot:
+                    continue
+                r_j = float(lines[b2].r[1] if end2 == 0 else lines[b2].r[-2])
+                cos = float(np.clip(u[slot] @ u[other], -1, 1))
+                sin = max(np.sqrt(1 - cos * cos), 0.05)
+                geo = max(geo, (r_j + r_i * cos) / sin)
+            other_end = paths[b][-1] if end == 0 else paths[b][0]
+            tmax = (0.45 if deg[other_end] == 3 else 0.9) * pl.length
+            t0 = min(max(0.5 * r_i, geo), tmax)
+            ts = np.unique(np.clip(t0 + 0.15 * r_i * np.arange(40), None, tmax))
+            queries.append(((b, end), pl, end == 1, ts, r_i, tmax))
+    if not queries:
+        return out
+    cen, nrm, rad, owner = [], [], [], []
+    for q, (key, pl, rev, ts, r_i, tmax) in enumerate(queries):
+        tt = pl.length - ts if rev else ts
+        pos, rr, tan = pl.at(tt)
+        cen.append(pos)
+        nrm.append(tan)
+        rad.append(rr)
+        owner.append(np.full(len(ts), q))
+    cen, nrm, rad, owner = map(np.concatenate, (cen, nrm, rad, owner))
+    e1 = np.array([any_perpendicular(n) for n in nrm])
+    e2 = np.cross(nrm, e1)
+    dirs = _plane_dirs(e1, e2, T.WALL_ANGLES)
+    o = np.repeat(cen, 8, axis=0)
+    t, hit = _rays(surface, o, dirs.reshape(-1, 3), np.repeat(2.5 * rad, 8))
+    ratio = np.where(hit, t / np.repeat(rad, 8), np.inf).reshape(-1, 8)
+    bad = np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1)
+    limit = np.log(opt.clean_ratio)
+    for q, (key, pl, rev, ts, r_i, tmax) in enumerate(queries):
+        bq = bad[owner == q]
+        ok = np.flatnonzero(bq <= limit)
+        t_clean = ts[ok[0]] if len(ok) else ts[int(np.argmin(bq))]
+        if not len(ok):
+            warnings.warn(f"junction near {np.round(pl.p[0] if not rev else pl.p[-1], 3).tolist()}: no clean "
+                          f"cross-section found along a branch within {tmax:.3g}; mesh quality may suffer",
+                          stacklevel=3)
+        out[key] = float(min(t_clean + opt.margin * r_i, tmax))
+    return out
+
+
+def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2, sec_rad, R, v0):
+    """Vertices (new) and 36 hexes of one bifurcation."""
+    d = info["d"]
+    Xp = info["X"]
+    slots = [int(s) for s in info["order"]]  # ccw around d
+    secs = [end_section[info["branch_end"][s]] for s in slots]
+    outward = []
+    for s, sec in zip(slots, secs):
+        b, end = info["branch_end"][s]
+        outward.append(sec_nrm[sec] * (1.0 if end == 0 else -1.0))
+    rmax = float(max(sec_rad[s] for s in secs))
+    reach = float(max(np.linalg.norm(sec_v[s, 4] - Xp) for s in secs)) + 2 * rmax
+    # reference segment from wall to wall along d
+    t, hit = _rays(surface, np.array([Xp, Xp]), np.array([d, -d]), np.array([reach, reach]))
+    if not hit.all():
+        raise MeshingError(f"bifurcation at {np.round(Xp, 3).tolist()}: the reference line does not reach the wall")
+    top, bot = Xp + t[0] * d, Xp - t[1] * d
+    M = 0.5 * (top + bot)
+    ref = np.array([bot, M + T.F_MID * (bot - M), M, M + T.F_MID * (top - M), top])
+    # half-sections of each branch's first section
+    grid = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])
+    halves = {}
+    for k, (sec, n_out) in enumerate(zip(secs, outward)):
+        e1, e2 = sec_e1[sec], sec_e2[sec]
+        ed = d - (d @ sec_nrm[sec]) * sec_nrm[sec]
+        ed /= np.linalg.norm(ed)
+        cand = grid @ np.array([e1, e2])
+        gx = grid[int(np.argmax(cand @ ed))]
+        gy = np.array([-gx[1], gx[0]])
+        y_ccw = np.cross(ed, n_out)
+        if (gy[0] * e1 + gy[1] * e2) @ y_ccw < 0:
+            gy = -gy
+        halves[(k, +1)] = sec_vid[sec][T.half_ids(gx, gy)]    # facing the next branch (ccw)
+        halves[(k, -1)] = sec_vid[sec][T.half_ids(gx, -gy)]   # facing the previous branch
+    # middle half-sections between consecutive branches
+    new_v = [ref]
+    ref_ids = v0 + np.arange(5)
+    nxt = v0 + 5
+    H = []
+    b1 = np.cross(d, any_perpendicular(d))
+    b0 = np.cross(b1, d)
+
+    def ang(v):
+        v = v - (v @ d) * d
+        return float(np.arctan2(v @ b1, v @ b0))
+
+    for k in range(3):
+        kn = (k + 1) % 3
+        hi = halves[(k, +1)]
+        hj = halves[(kn, -1)]
+        allv = sec_v.reshape(-1, 3)
+        a_i = ang(allv[hi[T.W2]] - M)
+        a_j = ang(allv[hj[T.W2]] - M)
+        delta = (a_j - a_i) % (2 * np.pi)
+        phi = a_i + 0.5 * delta
+        w = np.cos(phi) * b0 + np.sin(phi) * b1
+        t2, h2 = _rays(surface, M[None], w[None], np.array([reach]))
+        if not h2[0]:
+            raise MeshingError(f"bifurcation at {np.round(Xp, 3).tolist()}: middle section does not reach the wall")
+        W2 = M + t2[0] * w
+        mids = []
+        for A, B in ((top, W2), (W2, bot)):
+            c = 0.5 * (A + B)
+            chord = B - A
+            nrm = np.cross(np.cross(d, w), chord)  # in-plane normal of the chord
+            nrm /= np.linalg.norm(nrm)
+            if nrm @ (c - M) < 0:
+                nrm = -nrm
+            tt, hh = _rays(surface, c[None], nrm[None], np.array([reach]))
+            mids.append(c + (tt[0] if hh[0] else 0.0) * nrm)
+        W1, W3 = mids
+        Tn = [M + T.F_CORNER * (W3 - M), M + T.F_MID * (W2 - M), M + T.F_CORNER * (W1 - M)]
+        own = np.array([Tn[0], Tn[1], Tn[2], W1, W2, W3])
+        new_v.append(own)
+        mid = np.concatenate([ref_ids, nxt + np.arange(6)])
+        nxt += 6
+        H.append(np.concatenate([hi[T.HALF_QUADS], mid[T.HALF_QUADS]], axis=1))
+        H.append(np.concatenate([mid[T.HALF_QUADS], hj[T.HALF_QUADS]], axis=1))
+    return np.concatenate(new_v), np.concatenate(H)
+
+
+def _orient(V: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """Flip blocks whose corner Jacobians are all negative; report blocks that are not valid."""
+    J = corner_jacobians(V, H)
+    flip = np.all(J < 0, axis=1)
+    H = H.copy()
+    H[flip] = H[flip][:, [4, 5, 6, 7, 0, 1, 2, 3]]
+    J = corner_jacobians(V, H)
+    bad = np.flatnonzero(np.any(J <= 0, axis=1))
+    if len(bad):
+        warnings.warn(f"{len(bad)} block(s) with a non-positive corner Jacobian (first: block {int(bad[0])} "
+                      f"near {np.round(V[H[bad[0]]].mean(axis=0), 3).tolist()})", stacklevel=3)
+    return H
