@@ -195,3 +195,23 @@ def vtk_cell_type(p: int, dim: int = 3) -> int:
     if dim == 3:
         return VTK_HEXAHEDRON if p == 1 else VTK_LAGRANGE_HEXAHEDRON
     return VTK_QUAD if p == 1 else VTK_LAGRANGE_QUADRILATERAL
+
+
+@lru_cache(maxsize=None)
+def hex_face_nodes(p: int) -> np.ndarray:
+    """(6, (p+1)^2) tensor indices of each local face's nodes, as a tensor-ordered quad whose
+    da x db points out of the hexahedron. Faces: xi=0, xi=1, eta=0, eta=1, zeta=0, zeta=1."""
+    n = p + 1
+    g = np.arange(n**3).reshape(n, n, n)  # g[k, j, i]
+    # Each entry: the (n, n) array of node ids indexed [b, a] (a fastest after ravel).
+    faces = [
+        g[:, :, 0].T,    # xi=0:   a=k, b=j  (z x y = -x)
+        g[:, :, p],      # xi=1:   a=j, b=k  (y x z = +x)
+        g[:, 0, :],      # eta=0:  a=i, b=k  (x x z = -y)
+        g[:, p, :].T,    # eta=1:  a=k, b=i  (z x x = +y)
+        g[0, :, :].T,    # zeta=0: a=j, b=i  (y x x = -z)
+        g[p, :, :],      # zeta=1: a=i, b=j  (x x y = +z)
+    ]
+    out = np.stack([f.ravel() for f in faces]).astype(np.int64)
+    out.setflags(write=False)
+    return out
