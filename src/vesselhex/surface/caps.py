@@ -221,6 +221,7 @@ def cap_open_ends(
                 f"surface has a hole that is not an open end ({s.n_edges} edges near "
                 f"{x[0]:.6g},{x[1]:.6g},{x[2]:.6g}; {why})"
             )
+    V = snap_rims_to_planes(V, F, loops, stats, Fn)
     newV = [V]
     newF = [F]
     caps: list[Cap] = []
@@ -234,6 +235,29 @@ def cap_open_ends(
         nf += len(cf)
         caps.append(Cap(centre=s.centre, normal=s.normal, radius=s.radius, loop=lp, faces=ids))
     return np.vstack(newV), np.vstack(newF), caps
+
+
+def snap_rims_to_planes(
+    V: np.ndarray, F: np.ndarray, loops: list[np.ndarray], stats: list[LoopStats], Fn: np.ndarray
+) -> np.ndarray:
+    """Move each rim vertex onto its loop's fitted plane (caps must be exactly planar).
+
+    Raises InputError if that would fold a wall triangle (the rim is too far from planar).
+    """
+    V = V.copy()
+    moved = np.zeros(len(V), dtype=bool)
+    for lp, s in zip(loops, stats):
+        V[lp] -= ((V[lp] - s.centre) @ s.normal)[:, None] * s.normal
+        moved[lp] = True
+    touched = np.flatnonzero(moved[F].any(1))
+    n_new, _ = face_normals(V, F[touched])
+    if np.any(np.einsum("ij,ij->i", n_new, Fn[touched]) <= 0.0):
+        x = V[F[touched[np.argmin(np.einsum("ij,ij->i", n_new, Fn[touched]))], 0]]
+        raise InputError(
+            f"an open end near {x[0]:.6g},{x[1]:.6g},{x[2]:.6g} is too far from planar to cap "
+            "(flattening its rim folds the wall)"
+        )
+    return V
 
 
 def _plane_coords(P: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:

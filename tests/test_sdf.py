@@ -1,0 +1,142 @@
+"""Signed distance surface: analytic sphere, open surfaces, plane-constrained projection."""
+from __future__ import annotations
+
+import igl
+import numpy as np
+import pytest
+
+from conftest import data_path
+from vesselhex.implicit.base import ImplicitSurface
+from vesselhex.implicit.sdf import SignedDistanceSurface
+from vesselhex.surface import prepare_surface
+
+
+def icosphere(level=4, r=1.0):
+    V, F = igl.icosahedron()
+    V, F = igl.upsample(V, F, level)
+    return V / np.linalg.norm(V, axis=1)[:, None] * r, F.astype(np.int64)
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    V, F = icosphere(4, 2.0)
+    # the polyhedron lies between radius r_in (nearest face plane) and 2.0 (vertices)
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    r_in = np.min(np.abs(np.einsum("ij,ij->i", V[F[:, 0]], n / np.linalg.norm(n, axis=1)[:, None])))
+    return SignedDistanceSurface(V, F), 2.0 - r_in
+
+
+def pts(n=20000, seed=0):
+    x = np.random.default_rng(seed).normal(size=(n, 3))
+    return x / np.linalg.norm(x, axis=1)[:, None] * np.random.default_rng(seed + 1).uniform(0.2, 4.0, n)[:, None]
+
+
+def test_protocol(sphere):
+    assert isinstance(sphere[0], ImplicitSurface)
+    assert sphere[0].watertight
+
+
+def test_sphere_distance_vs_analytic(sphere):
+    s, sag = sphere
+    x = pts()
+    r = np.linalg.norm(x, axis=1)
+    d = s.value(x)
+    assert np.all(np.abs(d - (r - 2.0)) <= sag + 1e-12)
+    far = np.abs(r - 2.0) > sag
+    assert np.all(np.sign(d[far]) == np.sign(r[far] - 2.0))
+    g = s.gradient(x)
+    np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-12)
+    assert np.min(np.einsum("ij,ij->i", g, x / r[:, None])) > 0.99
+
+
+def test_gradient_on_surface_is_face_normal(sphere):
+    s, _ = sphere
+    c = s.V[s.F[:10]].mean(1)
+    g = s.gradient(c)
+    np.testing.assert_allclose(g, s.face_normals[:10], atol=1e-9)
+
+
+def test_chunking_gives_same_answer():
+    V, F = icosphere(3)
+    x = pts(5000)
+    a = SignedDistanceSurface(V, F).value(x)
+    b = SignedDistanceSurface(V, F, chunk=777).value(x)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_projection_lands_on_surface(sphere):
+    s, _ = sphere
+    x = pts()
+    p = s.project(x)
+    assert p.converged.all()
+    # oracle: libigl's brute-force-free point/mesh distance of the projected points
+    d2, _, _ = igl.point_mesh_squared_distance(p.points, s.V, s.F)
+    assert np.sqrt(d2).max() < 1e-12
+    # and it is the closest point: never farther than the analytic bound
+    assert np.all(np.linalg.norm(p.points - x, axis=1) <= np.abs(np.linalg.norm(x, axis=1) - 2.0) + 1e-9 + 0.05)
+
+
+def test_plane_constrained_projection(sphere):
+    s, _ = sphere
+    rng = np.random.default_rng(3)
+    x = pts(5000)
+    n = rng.normal(size=x.shape)
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    # keep planes that cut the sphere well (distance from the centre < 1.5 of radius 2)
+    keep = np.abs(np.einsum("ij,ij->i", x, n)) < 1.5
+    x, n = x[keep], n[keep]
+    p = s.project(x, scale=np.full(len(x), 2.0), plane_normal=n, tol=1e-9)
+    assert p.converged.mean() > 0.999
+    c = p.converged
+    off_plane = np.abs(np.einsum("ij,ij->i", p.points - x, n))
+    assert off_plane.max() < 1e-12
+    d2, _, _ = igl.point_mesh_squared_distance(p.points[c], s.V, s.F)
+    assert np.sqrt(d2).max() <= 2e-9 * 1.0001
+    np.testing.assert_array_less(p.residual[c], 2e-9 + 1e-15)
+
+
+def test_plane_projection_reports_failure(sphere):
+    s, _ = sphere
+    x = np.array([[0, 0, 3.0]])
+    p = s.project(x, scale=np.array([2.0]), plane_normal=np.array([[0, 0, 1.0]]))
+    assert not p.converged[0] and p.residual[0] > 0.9
+    np.testing.assert_allclose(p.points[0, 2], 3.0)
+
+
+def test_open_surface_uses_winding_sign():
+    V, F = icosphere(3)
+    s = SignedDistanceSurface(V, F[1:])  # one face missing
+    assert not s.watertight
+    x = pts(3000)
+    r = np.linalg.norm(x, axis=1)
+    ok = np.abs(r - 1) > 0.1
+    d = s.value(x[ok])
+    assert np.mean(np.sign(d) == np.sign(r[ok] - 1)) > 0.995
+    # distance magnitude is the exact closest-point distance
+    c, _ = s.closest(x[ok])
+    np.testing.assert_allclose(np.abs(d), np.linalg.norm(x[ok] - c, axis=1), rtol=1e-12)
+
+
+def test_cap_rim_projection_on_real_vessel():
+    ps = prepare_surface(data_path("surfaces", "abdominal-aorta-open.stl"))
+    s = SignedDistanceSurface.from_prepared(ps)
+    assert s.watertight
+    for cap in ps.caps:
+        # points on a circle slightly inside the rim, in the cap plane
+        a = np.cross(cap.normal, [1.0, 0, 0])
+        a /= np.linalg.norm(a)
+        b = np.cross(cap.normal, a)
+        t = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+        x = cap.centre + 0.9 * cap.radius * (np.cos(t)[:, None] * a + np.sin(t)[:, None] * b)
+        p = s.project(x, scale=np.full(len(x), cap.radius), plane_normal=np.tile(cap.normal, (len(x), 1)))
+        assert p.converged.all()
+        assert np.abs((p.points - cap.centre) @ cap.normal).max() < 1e-9 * cap.radius
+        # landed on the rim (wall, not the cap interior): close to the rim polygon
+        A = ps.V[cap.loop]
+        B = np.roll(A, -1, axis=0)
+        AB = B - A
+        t = np.clip(np.einsum("pkj,kj->pk", p.points[:, None] - A, AB) / np.einsum("kj,kj->k", AB, AB), 0, 1)
+        dseg = np.linalg.norm(p.points[:, None] - (A + t[..., None] * AB), axis=2).min(1)
+        assert dseg.max() < 1e-8 * cap.radius
+        # inside/outside: just inside the vessel is negative
+        assert s.value((cap.centre - 0.1 * cap.radius * cap.normal)[None])[0] < 0
