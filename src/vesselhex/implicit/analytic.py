@@ -56,7 +56,7 @@ class Cylinder:
             return newton_project(self, x, scale=scale, plane_normal=plane_normal, tol=tol)
         r = self._radial(x)
         n = np.linalg.norm(r, axis=1)
-        ok = n > 0
+        ok = n > 1e-12 * self.radius  # on the axis (up to rounding) the direction is undefined
         p = x.copy()
         p[ok] += (self.radius / n[ok] - 1.0)[:, None] * r[ok]
         res = np.where(ok, 0.0, np.inf)
@@ -100,7 +100,7 @@ class Sphere:
             r = np.sqrt(np.maximum(r2, 0.0))
         d = x - c
         n = np.linalg.norm(d, axis=1)
-        ok &= n > 0
+        ok &= n > 1e-12 * self.radius
         p = x.copy()
         p[ok] = c[ok] + (r[ok] / n[ok])[:, None] * d[ok]
         return Projection(p, ok, np.where(ok, 0.0, np.inf))

@@ -168,8 +168,10 @@ def ray_to_surface(
 
 
 def _illinois(surface, o, d, lo, hi, flo, fhi, width_tol, max_iter: int = 100) -> np.ndarray:
-    """Vectorised Illinois refinement of brackets flo < 0 <= fhi; returns the root estimate."""
+    """Vectorised Illinois refinement of brackets flo < 0 <= fhi; returns the root estimate
+    (linear interpolation of the true values on the final bracket)."""
     lo, hi, flo, fhi = lo.copy(), hi.copy(), flo.copy(), fhi.copy()
+    vlo, vhi = flo.copy(), fhi.copy()  # true values (flo/fhi get halved by the Illinois rule)
     side = np.zeros(lo.shape, dtype=np.int8)  # which end moved last (-1 lo, +1 hi)
     result = np.where(fhi == 0, hi, np.nan)
     act = np.flatnonzero(fhi != 0)
@@ -183,17 +185,20 @@ def _illinois(surface, o, d, lo, hi, flo, fhi, width_tol, max_iter: int = 100) -
         neg = ft < 0
         sd = side[act]
         # Illinois: halve the stale end's value when the same end moves twice in a row
-        fhi[act] = np.where(neg & (sd == -1), fb * 0.5, fhi[act])
-        flo[act] = np.where(~neg & (sd == 1), fa * 0.5, flo[act])
+        fhi[act] = np.where(neg & (sd == -1), fb * 0.5, fb)
+        flo[act] = np.where(~neg & (sd == 1), fa * 0.5, fa)
         lo[act] = np.where(neg, t, a)
+        hi[act] = np.where(neg, b, t)
         flo[act] = np.where(neg, ft, flo[act])
-        hi[act] = np.where(neg, hi[act], t)
         fhi[act] = np.where(neg, fhi[act], ft)
+        vlo[act] = np.where(neg, ft, vlo[act])
+        vhi[act] = np.where(neg, vhi[act], ft)
         side[act] = np.where(neg, -1, 1)
         exact = ft == 0
+        result[act[exact]] = t[exact]
         done = exact | (hi[act] - lo[act] <= width_tol[act])
-        result[act[done]] = np.where(exact[done], t[done], 0.5 * (lo[act[done]] + hi[act[done]]))
         act = act[~done]
-    if act.size:
-        result[act] = 0.5 * (lo[act] + hi[act])
+    rest = np.isnan(result)
+    a, b, fa, fb = lo[rest], hi[rest], vlo[rest], vhi[rest]
+    result[rest] = np.clip(b - fb * (b - a) / (fb - fa), a, b)
     return result
