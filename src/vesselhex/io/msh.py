@@ -3,8 +3,8 @@
 Physical groups: one 3-D group per volume region (tag = region + 1, name from region_names)
 and one 2-D group per boundary tag (tag = bface tag, name from tag_names). In 4.1 files each
 group has its own entity (volume entity tag = region + 1, surface entity tag = boundary tag).
-Hexahedra get element tags 1..ne in region order (the cell order itself when regions are
-contiguous), boundary quads follow. Big arrays are streamed in chunks.
+Element blocks are grouped by region / boundary tag, but element tags keep the mesh order:
+cell c has tag c + 1, boundary quad f has tag ne + f + 1. Big arrays are streamed in chunks.
 """
 from __future__ import annotations
 
@@ -85,17 +85,15 @@ def _plan(mesh: HexMesh):
         raise OptionError("volume regions must be >= 0")
     if tags.size and tags.min() < 1:
         raise OptionError("boundary tags must be >= 1 to become gmsh physical groups")
-    blocks, tag = [], 1
+    blocks, tag = [], 1  # first_tag: offset added to the row index (cells 1, quads ne + 1)
     for r in regions:
         rows = slice(None) if regions.size == 1 else np.flatnonzero(region == r)
         cnt = mesh.n_cells if regions.size == 1 else rows.size
-        blocks.append(_Block(3, int(r) + 1, GMSH_HEX_TYPES[p], rows, cnt, tag))
-        tag += cnt
+        blocks.append(_Block(3, int(r) + 1, GMSH_HEX_TYPES[p], rows, cnt, 1))
     for t in tags:
         rows = slice(None) if tags.size == 1 else np.flatnonzero(mesh.bface_tag == t)
         cnt = mesh.bfaces.shape[0] if tags.size == 1 else rows.size
-        blocks.append(_Block(2, int(t), GMSH_QUAD_TYPES[p], rows, cnt, tag))
-        tag += cnt
+        blocks.append(_Block(2, int(t), GMSH_QUAD_TYPES[p], rows, cnt, mesh.n_cells + 1))
     return regions, tags, blocks
 
 
@@ -134,12 +132,11 @@ def _conn_chunks(mesh: HexMesh, b: _Block):
     perm = tensor_to_gmsh_hex(mesh.order) if b.dim == 3 else tensor_to_gmsh_quad(mesh.order)
     for lo in range(0, b.count, CHUNK):
         hi = min(lo + CHUNK, b.count)
-        if isinstance(b.rows, slice):
-            conn = src[lo:hi][:, perm]
-        else:
-            conn = src[b.rows[lo:hi]][:, perm]
-        conn = conn.astype(np.int64) + 1
-        yield np.arange(b.first_tag + lo, b.first_tag + hi, dtype=np.int64), conn
+        rows = np.arange(lo, hi) if isinstance(b.rows, slice) else b.rows[lo:hi]
+        conn = src[lo:hi] if isinstance(b.rows, slice) else src[rows]
+        conn = conn[:, perm].astype(np.int64) + 1
+        # element tag = 1 + cell index (quads follow the cells): readers restore the order
+        yield rows.astype(np.int64) + b.first_tag, conn
 
 
 # ---------------------------------------------------------------- 4.1

@@ -88,7 +88,7 @@ def _read_msh(path: Path) -> HexMesh:
         htype = hex_types[0]
         p = GMSH_HEX_ORDER[htype]
         hinv = inverse(tensor_to_gmsh_hex(p))
-        cells, region, names = [], [], {}
+        cells, region, names, ctags = [], [], {}, []
         for dim, ent in gmsh.model.getEntities(3):
             etags, enodes = gmsh.model.mesh.getElementsByType(htype, ent)
             if etags.size == 0:
@@ -99,11 +99,13 @@ def _read_msh(path: Path) -> HexMesh:
                 names[r] = gmsh.model.getPhysicalName(3, int(phys[0])) or f"volume_{r}"
             cells.append(idx(enodes).reshape(etags.size, -1)[:, hinv])
             region.append(np.full(etags.size, r, np.int32))
-        cells = np.concatenate(cells)
-        region = np.concatenate(region)
+            ctags.append(etags)
+        by_tag = np.argsort(np.concatenate(ctags), kind="stable")  # the file's element order
+        cells = np.concatenate(cells)[by_tag]
+        region = np.concatenate(region)[by_tag]
         qtype = GMSH_QUAD_TYPES.get(p)
         qinv = inverse(tensor_to_gmsh_quad(p))
-        bfaces, btag, tnames = [], [], {}
+        bfaces, btag, tnames, ftags = [], [], {}, []
         for dim, ent in gmsh.model.getEntities(2):
             etags, enodes = gmsh.model.mesh.getElementsByType(qtype, ent)
             if etags.size == 0:
@@ -113,6 +115,7 @@ def _read_msh(path: Path) -> HexMesh:
             tnames[t] = (gmsh.model.getPhysicalName(2, t) if len(phys) else "") or f"boundary_{t}"
             bfaces.append(idx(enodes).reshape(etags.size, -1)[:, qinv])
             btag.append(np.full(etags.size, t, np.int32))
+            ftags.append(etags)
     finally:
         gmsh.model.remove()
         if started:
@@ -121,8 +124,9 @@ def _read_msh(path: Path) -> HexMesh:
               region_names=names or {0: "volume"})
     if not bfaces:
         return _with_boundary(pts, cells, p, **kw)
+    by_tag = np.argsort(np.concatenate(ftags), kind="stable")
     return HexMesh(points=pts, cells=cells, order=p, cell_block=np.zeros(cells.shape[0], np.int32),
-                   bfaces=np.concatenate(bfaces), bface_tag=np.concatenate(btag),
+                   bfaces=np.concatenate(bfaces)[by_tag], bface_tag=np.concatenate(btag)[by_tag],
                    tag_names=tnames, **kw)
 
 
@@ -139,7 +143,7 @@ def _read_vtu(path: Path) -> HexMesh:
     ug = rdr.GetOutput()
     if ug is None or ug.GetNumberOfCells() == 0:
         raise InputError(f"{path}: no cells (garbled or empty .vtu)")
-    types = np.unique(vtk_to_numpy(ug.GetCellTypesArray()))
+    types = np.unique(vtk_to_numpy(ug.GetDistinctCellTypesArray()))
     if len(types) != 1 or types[0] not in (VTK_HEXAHEDRON, VTK_LAGRANGE_HEXAHEDRON):
         raise InputError(f"{path}: expected only hexahedra (VTK types 12 or 72), got {types.tolist()}")
     ca = ug.GetCells()
