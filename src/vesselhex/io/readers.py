@@ -219,6 +219,7 @@ def _read_synthaorta(path: Path, ref: int | None = None, case: int | None = None
     else:
         tag[:] = 1
         names = {1: "wall"}
+    names = {t: nm for t, nm in names.items() if np.any(tag == t)}
     return HexMesh(points=nodes, cells=cells, order=1, cell_block=np.zeros(len(cells), np.int32),
                    bfaces=bf, bface_tag=tag, tag_names=names)
 
