@@ -344,11 +344,13 @@ def _add_surface(pl, surf, edges, values: np.ndarray | None, tag_names: dict, *,
             rgb[caps] = _category_colours(tags[caps])
         surf.cell_data["colour"] = rgb
         pl.add_mesh(surf, scalars="colour", rgb=True, **kw)
-        entries = [[str(tag_names.get(int(t), f"tag {t}")), tuple(rgb[np.flatnonzero(tags == t)[0]] / 255.0)]
+        # VTK's legend writes each label in its entry's colour: darken pale colours to read.
+        entries = [[str(tag_names.get(int(t), f"tag {t}")),
+                    tuple(0.8 * rgb[np.flatnonzero(tags == t)[0]] / 255.0)]
                    for t in np.unique(tags) if t != 0]
         if legend and 0 < len(entries) <= 12:
             pl.add_legend(entries, bcolor="white", border=False, loc="lower right",
-                          size=(0.16, 0.04 * len(entries) + 0.02), face="rectangle")
+                          size=(0.12, 0.03 * len(entries) + 0.01), face="rectangle")
     if edges is not None and edges.n_points:
         _lines_in_front(pl.add_mesh(edges, color=EDGE_COLOUR, line_width=_line_width(pl),
                                     lighting=False))
