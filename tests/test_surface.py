@@ -17,6 +17,7 @@ OPEN = {
     "carotid-bifurcation-metres.stl": 3,
     "coronary-phantom.stl": 7,
 }
+CLOSED = {"abdominal-aorta-capped.stl": 3, "aorta-segment-closed.stl": 2}  # rounded ends, cut flat
 
 
 def surf(name: str):
@@ -182,11 +183,11 @@ def test_non_orientable_moebius():
 
 
 # ---------------------------------------------------------------- rims and caps
-@pytest.mark.parametrize("name", list(OPEN))
-def test_open_surfaces_are_capped(name):
+@pytest.mark.parametrize("name", list(OPEN) + list(CLOSED))
+def test_surfaces_are_capped(name):
     s = prepare_surface(surf(name))
-    assert s.was_open
-    assert len(s.caps) == OPEN[name]
+    assert s.was_open == (name in OPEN)
+    assert len(s.caps) == {**OPEN, **CLOSED}[name]
     assert_closed_oriented(s.V, s.F)
     # outside oracle for "normal points out": libigl winding number just outside / inside each cap
     for c in s.caps:
@@ -229,3 +230,15 @@ def test_carotid_metres_vs_millimetres():
 def test_bad_scale():
     with pytest.raises(InputError, match="scale"):
         prepare_surface(surf("carotid-bifurcation-metres.stl"), scale=-1)
+
+
+def test_capped_aorta_caps_match_open_version():
+    """The vmtk capped aorta (rounded ends) gives the same three ends as the open one."""
+    a = prepare_surface(surf("abdominal-aorta-open.stl"))
+    b = prepare_surface(surf("abdominal-aorta-capped.stl"))
+    for ca in a.caps:
+        d = [np.linalg.norm(cb.centre - ca.centre) for cb in b.caps]
+        cb = b.caps[int(np.argmin(d))]
+        assert min(d) < 1.0 * ca.radius
+        assert cb.radius == pytest.approx(ca.radius, rel=0.1)
+        assert np.dot(ca.normal, cb.normal) > 0.7  # vmtk cut the open iliacs ~35 deg off our axis cut

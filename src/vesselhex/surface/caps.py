@@ -3,7 +3,9 @@
 A rim is a boundary loop of the cleaned surface that looks like a vessel opening: planar
 (relative to its radius), with the wall leaving it roughly perpendicular to its plane.
 Each rim is closed by a planar triangulation in its fitted plane. Already closed inputs are
-searched for flat caps (connected coplanar, roughly circular regions).
+searched for flat caps (connected coplanar, roughly circular regions); if there are none, the
+rounded ends (smoothed caps) are found as geodesic-distance maxima, cut off by a plane
+perpendicular to the vessel axis where the wall becomes tube-like, and capped flat.
 All tolerances are relative to the loop or vessel size, so metres and millimetres behave alike.
 """
 from __future__ import annotations
@@ -101,15 +103,17 @@ def prepare_surface(
         raise InputError(f"surface scale must be a positive number, got {scale}")
     V, F = clean.clean_surface(V * float(scale), F)
     loops = boundary_loops(F)
+    was_open = bool(loops)
+    if not was_open:
+        F = clean.orient_outward(V, F)
+        caps = find_flat_caps(V, F)
+        if not caps:
+            # rounded ends (e.g. smoothed caps): cut each flat, then cap like open ends
+            V, F, n_cut = cut_dome_ends(V, F)
+            loops = boundary_loops(F) if n_cut else []
     if loops:
         V, F, caps = cap_open_ends(V, F, loops)
-        was_open = True
-    else:
-        caps = []
-        was_open = False
     F = clean.orient_outward(V, F)
-    if not loops:
-        caps = find_flat_caps(V, F)
     for c in caps:
         c.normal = _outward_normal(V, F[c.faces], c.normal)
     return PreparedSurface(V=V, F=F, caps=caps, was_open=was_open)
@@ -354,8 +358,11 @@ def find_flat_caps(V: np.ndarray, F: np.ndarray) -> list[Cap]:
     g = sp.coo_matrix((np.ones(len(link)), (link[:, 0], link[:, 1])), shape=(m, m))
     k, lab = connected_components(g, directed=False)
     sizes = np.bincount(lab, minlength=k)
+    area = np.bincount(lab, weights=A, minlength=k)
+    E_len = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean()
     caps: list[Cap] = []
-    for r in np.flatnonzero(sizes >= CAP_MIN_FACES):
+    # a cap's radius spans a few edges at least
+    for r in np.flatnonzero((sizes >= CAP_MIN_FACES) & (area >= np.pi * (1.5 * E_len) ** 2)):
         faces = np.flatnonzero(lab == r)
         cap = _flat_region_cap(V, F, Fn, A, faces)
         if cap is not None:
@@ -392,3 +399,181 @@ def _flat_region_cap(V, F, Fn, A, faces) -> Cap | None:
         return None
     # loop of a region boundary follows the region's faces; keep as is
     return Cap(centre=s.centre, normal=s.normal, radius=s.radius, loop=loop, faces=faces.astype(np.int64))
+
+
+# ---------------------------------------------------------------- rounded (dome) ends of closed inputs
+DOME_MAX_TILT = 0.3        # wall along the cut: mean |n . axis| (0 = wall parallel to the axis)
+DOME_MAX_AREA = 4.0        # dome area / (pi r^2)
+DOME_MARGIN = 0.25         # cut this many radii beyond where the wall becomes tube-like
+TIP_RINGS = 6              # a tip is a geodesic-distance maximum over this many vertex rings
+
+
+def _vertex_graph(V: np.ndarray, F: np.ndarray):
+    E, _, _ = clean.edge_table(F)
+    w = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
+    n = len(V)
+    g = sp.coo_matrix((np.r_[w, w], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(n, n)).tocsr()
+    return E, w, g
+
+
+def find_tips(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Candidate vessel ends: vertices of maximal geodesic distance from one end in their neighbourhood."""
+    from scipy.sparse.csgraph import dijkstra
+
+    E, w, g = _vertex_graph(V, F)
+    d0 = dijkstra(g, indices=0)
+    t0 = int(np.argmax(d0))
+    D = dijkstra(g, indices=t0)
+    M = D.copy()
+    for _ in range(TIP_RINGS):
+        Mn = M.copy()
+        np.maximum.at(Mn, E[:, 0], M[E[:, 1]])
+        np.maximum.at(Mn, E[:, 1], M[E[:, 0]])
+        M = Mn
+    cand = np.flatnonzero(D >= M)
+    return np.r_[t0, cand[np.argsort(-D[cand])]].astype(np.int64)
+
+
+def _dome_cut(V, F, Fn, A, E, t) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Find where to cut the rounded end at tip vertex t.
+
+    Walks a plane from the tip along the vessel axis (re-estimated from the cross-section
+    centroid) until the wall crossing it is tube-like. Returns (dome vertex ids, plane point,
+    axis pointing into the vessel) or None if t is not a vessel end.
+    """
+    h = float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
+    tri_t = np.flatnonzero((F == t).any(1))
+    a = -(Fn[tri_t] * A[tri_t, None]).sum(0)
+    a /= np.linalg.norm(a)
+    total = A.sum()
+    n = len(V)
+    s = h
+    found = None
+    for _ in range(400):
+        hv = (V - V[t]) @ a
+        inside = hv < s
+        keep = inside[E[:, 0]] & inside[E[:, 1]]
+        g = sp.coo_matrix((np.ones(keep.sum()), (E[keep, 0], E[keep, 1])), shape=(n, n))
+        _, lab = connected_components(g, directed=False)
+        region = inside & (lab == lab[t])
+        rf = region[F]
+        cross = np.flatnonzero(rf.any(1) & ~rf.all(1))
+        if A[rf.all(1)].sum() > 0.25 * total or len(cross) == 0:
+            return None
+        # crossing points of the edges leaving the region
+        ce = E[region[E[:, 0]] != region[E[:, 1]]]
+        ce = ce[(region[ce[:, 0]] & (np.abs(hv[ce[:, 1]] - s) < 2 * h)) | (region[ce[:, 1]] & (np.abs(hv[ce[:, 0]] - s) < 2 * h))]
+        if len(ce) >= 6:
+            ta = (s - hv[ce[:, 0]]) / (hv[ce[:, 1]] - hv[ce[:, 0]])
+            X = V[ce[:, 0]] + ta[:, None] * (V[ce[:, 1]] - V[ce[:, 0]])
+            c = X.mean(0)
+            rho = float(np.linalg.norm(X - c, axis=1).mean())
+            tilt = float(np.abs(Fn[cross] @ a).mean())
+            if found is None and tilt < DOME_MAX_TILT and rho > 2 * h:
+                found = s + DOME_MARGIN * rho
+            if found is not None and s >= found:
+                dome_area = A[rf.any(1)].sum()
+                if dome_area > DOME_MAX_AREA * np.pi * rho**2 or tilt > DOME_MAX_TILT:
+                    return None
+                return np.flatnonzero(region), V[t] + s * a, a
+            if len(X) >= 6 and np.linalg.norm(c - V[t]) > 0:
+                a_new = (c - V[t]) / np.linalg.norm(c - V[t])
+                if found is None:
+                    a = a_new
+        s += 0.5 * h
+    return None
+
+
+def _plane_split(V: np.ndarray, F: np.ndarray, region: np.ndarray, p0: np.ndarray, a: np.ndarray, h: float):
+    """Cut the surface along the plane (p0, a), dropping the part on the region side (h.a < 0).
+
+    Vertices within 0.25 h of the plane are first moved onto it (no sliver triangles); crossing
+    edges get a new vertex in the plane. Returns (V', F') with the new rim exactly in the plane.
+    """
+    V = V.copy()
+    local = np.zeros(len(V), dtype=bool)
+    local[F[region[F].any(1)]] = True
+    hv = (V - p0) @ a
+    snap = local & (np.abs(hv) < 0.25 * h)
+    V[snap] -= hv[snap, None] * a
+    hv[snap] = 0.0
+    side = np.where(hv < 0, -1, np.where(hv > 0, 1, 0))
+    # the dome: the region side connected to the tip region through local faces
+    inn = (side < 0) & local
+    sf = side[F]
+    touch = inn[F].any(1)
+    drop = touch & (sf <= 0).all(1)
+    mixed = touch & (sf > 0).any(1) & (sf < 0).any(1)
+    keepF = F[~drop & ~mixed]
+    M = F[mixed]
+    sm = side[M]
+    # rotate each mixed face so that corner 0 is the unique vertex of its kind:
+    # case A: one 'in' vertex (others out or on), case B: one 'out' vertex (others in or on)
+    n_in = (sm < 0).sum(1)
+    n_out = (sm > 0).sum(1)
+    caseA = n_in == 1
+    lone = np.where(caseA, np.argmax(sm < 0, axis=1), np.argmax(sm > 0, axis=1))
+    # (1 in, 1 out, 1 on): use case B with the out vertex as lone corner
+    both = (n_in == 1) & (n_out == 1)
+    caseA = caseA & ~both
+    lone = np.where(both, np.argmax(sm > 0, axis=1), lone)
+    r = (lone[:, None] + np.arange(3)) % 3
+    R = np.take_along_axis(M, r, axis=1)
+    Rs = np.take_along_axis(sm, r, axis=1)
+    # new points on edges (0,1) and (0,2) where they cross the plane
+    e01 = np.sort(R[:, [0, 1]], axis=1)
+    e02 = np.sort(R[:, [0, 2]], axis=1)
+    cross01 = Rs[:, 0] * Rs[:, 1] < 0
+    cross02 = Rs[:, 0] * Rs[:, 2] < 0
+    allE = np.vstack([e01[cross01], e02[cross02]])
+    uE, inv = np.unique(allE, axis=0, return_inverse=True)
+    t = hv[uE[:, 0]] / (hv[uE[:, 0]] - hv[uE[:, 1]])
+    P = V[uE[:, 0]] + t[:, None] * (V[uE[:, 1]] - V[uE[:, 0]])
+    P -= ((P - p0) @ a)[:, None] * a
+    pid = len(V) + inv.reshape(-1)
+    q01 = np.where(cross01, 0, R[:, 1]).astype(np.int64)
+    q02 = np.where(cross02, 0, R[:, 2]).astype(np.int64)
+    q01[cross01] = pid[: cross01.sum()]
+    q02[cross02] = pid[cross01.sum() :]
+    new = []
+    # case A (corner 0 'in', dropped): keep quad (q01, R1, R2, q02) where R1,R2 are out/on
+    A_ = caseA
+    new.append(np.stack([q01[A_], R[A_, 1], R[A_, 2]], 1))
+    new.append(np.stack([q01[A_], R[A_, 2], q02[A_]], 1))
+    # case B (corner 0 'out', kept): keep triangle (R0, q01, q02)
+    B_ = ~caseA
+    new.append(np.stack([R[B_, 0], q01[B_], q02[B_]], 1))
+    F2 = np.vstack([keepF] + new)
+    F2 = F2[(F2[:, 0] != F2[:, 1]) & (F2[:, 1] != F2[:, 2]) & (F2[:, 0] != F2[:, 2])]
+    return np.vstack([V, P]), F2
+
+
+def cut_dome_ends(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Cut the rounded end at each detected vessel tip with a plane, leaving open planar rims.
+
+    Returns (V', F', number of ends cut).
+    """
+    removed = np.zeros(len(V), dtype=bool)
+    n_cut = 0
+    for t in find_tips(V, F):
+        if t >= len(removed) or removed[t]:
+            continue
+        Fn, A = face_normals(V, F)
+        E, _, _ = clean.edge_table(F)
+        cut = _dome_cut(V, F, Fn, A, E, t)
+        if cut is None:
+            continue
+        region_ids, p0, a = cut
+        region = np.zeros(len(V), dtype=bool)
+        region[region_ids] = True
+        if removed[region_ids].any():
+            continue
+        h = float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
+        V, F = _plane_split(V, F, region, p0, a, h)
+        removed = np.r_[removed, np.zeros(len(V) - len(removed), dtype=bool)]
+        removed[region_ids] = True
+        n_cut += 1
+    if n_cut == 0:
+        return V, F, 0
+    V2, F2 = clean.remove_unreferenced(V, F)
+    return V2, F2, n_cut
