@@ -18,7 +18,7 @@ from vesselhex.errors import MeshingError, OptionError
 from vesselhex.implicit.base import ImplicitSurface
 from vesselhex.mesh.distribution import Distribution, EdgeDistributions, edge_parameters
 from vesselhex.mesh.hexmesh import HexMesh
-from vesselhex.mesh.tfi import edge_linear, edge_quadratic, hex_interior, quad_coons, quad_parameters
+from vesselhex.mesh.tfi import edge_linear, edge_quadratic, hex_interior_kji, quad_coons, quad_parameters
 from vesselhex.mesh.topology import (
     FACE_AXIS,
     FACE_INWARD,
@@ -120,8 +120,10 @@ def generate_mesh(
         _project_wall_faces(topo, lay, vscale, epts, tpar, points, proj, report)
 
     # --- block interiors and connectivity
-    _interiors(topo, n, tpar, points, report)
-    cells, cell_block, bfaces, bface_tag = _connectivity(topo, blocks, n, order, n_el, report)
+    report("interiors", 0.0)
+    ids = block_node_ids(topo, n)  # (nb, n, n, n) [b, i, j, k]
+    _interiors(topo, ids, tpar, points, report)
+    cells, cell_block, bfaces, bface_tag = _connectivity(topo, ids, blocks, order, n_el, report)
     return HexMesh(
         points=points,
         cells=cells,
@@ -249,9 +251,9 @@ def _block_axis_params(topo: Topology, tpar: np.ndarray, sel: np.ndarray) -> lis
     return out
 
 
-def _interiors(topo, n, tpar, points, report) -> None:
+def _interiors(topo, ids_all, tpar, points, report) -> None:
     """Block interior nodes by hex transfinite interpolation, chunked over blocks."""
-    report("interiors", 0.0)
+    n = ids_all.shape[1]
     m = n - 2
     nb = topo.n_blocks
     lay = topo.layout(n)
@@ -259,24 +261,28 @@ def _interiors(topo, n, tpar, points, report) -> None:
         chunk = max(1, CHUNK_NODES // n**3)
         for b0 in range(0, nb, chunk):
             sel = np.arange(b0, min(nb, b0 + chunk))
-            ids = block_node_ids(topo, n, sel)
+            ids = ids_all[sel]
             faces = []
             for f in range(6):
                 idx = [slice(None)] * 4
                 idx[1 + FACE_AXIS[f]] = 0 if FACE_SIDE[f] == 0 else n - 1
                 faces.append(points[ids[tuple(idx)]])
             r, s, t = _block_axis_params(topo, tpar, sel)
-            x = hex_interior(faces, r, s, t)
+            x = hex_interior_kji(faces, r, s, t)  # (3, nbc, k, j, i)
             start = lay.block_base + b0 * m**3
-            points[start: start + sel.size * m**3] = x.transpose(0, 3, 2, 1, 4).reshape(-1, 3)
+            points[start: start + sel.size * m**3].T[...] = x.reshape(3, -1)
             report("interiors", min(1.0, (b0 + sel.size) / nb))
     report("interiors", 1.0)
 
 
-def _connectivity(topo, blocks, n, p, n_el, report):
-    """Cells (nb*n_el^3, (p+1)^3) and outward boundary quads of every tagged block face."""
+def _connectivity(topo, ids, blocks, p, n_el, report):
+    """Cells (nb*n_el^3, (p+1)^3) and outward boundary quads of every tagged block face.
+
+    ids: (nb, n, n, n) block node ids [b, i, j, k]. Gathers use flat indices (np.take), which is
+    several times faster than numpy's multi-array fancy indexing.
+    """
     report("connectivity", 0.0)
-    nb = topo.n_blocks
+    nb, n = ids.shape[0], ids.shape[1]
     tags = np.asarray(blocks.face_tags)
     q = np.arange(p + 1)
     e = np.arange(n_el) * p
@@ -284,30 +290,25 @@ def _connectivity(topo, blocks, n, p, n_el, report):
     I = (e[None, None, :, None, None, None] + q[None, None, None, None, None, :])
     J = (e[None, :, None, None, None, None] + q[None, None, None, None, :, None])
     K = (e[:, None, None, None, None, None] + q[None, None, None, :, None, None])
+    lin = ((I * n + J) * n + K).ravel()
+    cells = np.take(ids.reshape(nb, n**3), lin, axis=1).reshape(nb * n_el**3, (p + 1) ** 3)
     # quad dims (eb, ea, qb, qa) -> face node (a, b)
     QA = e[None, :, None, None] + q[None, None, None, :]
     QB = e[:, None, None, None] + q[None, None, :, None]
-    cells, bfaces, btags = [], [], []
-    chunk = max(1, CHUNK_NODES // n**3)
-    for b0 in range(0, nb, chunk):
-        sel = np.arange(b0, min(nb, b0 + chunk))
-        ids = block_node_ids(topo, n, sel)
-        cells.append(ids[:, I, J, K].reshape(sel.size * n_el**3, (p + 1) ** 3))
-        for f in range(6):
-            bsel = np.flatnonzero(tags[sel, f] != FACE_INTERIOR)
-            if bsel.size == 0:
-                continue
-            idx: list = [bsel, slice(None), slice(None), slice(None)]
-            idx[1 + FACE_AXIS[f]] = 0 if FACE_SIDE[f] == 0 else n - 1
-            fa = ids[tuple(idx)]  # (nsel, n, n) indexed [a, b] (remaining axes in order)
-            if FACE_INWARD[f]:
-                fa = fa.transpose(0, 2, 1)
-            bfaces.append(fa[:, QA, QB].reshape(bsel.size * n_el**2, (p + 1) ** 2))
-            btags.append(np.repeat(tags[sel[bsel], f].astype(np.int32), n_el**2))
-        report("connectivity", min(1.0, (b0 + sel.size) / nb))
-    dtype = topo.layout(n).dtype
+    qlin = (QA * n + QB).ravel()
+    qlin_t = (QB * n + QA).ravel()  # transposed: faces whose (a x b) points into the block
+    bfaces, btags = [], []
+    for f in range(6):
+        bsel = np.flatnonzero(tags[:, f] != FACE_INTERIOR)
+        if bsel.size == 0:
+            continue
+        idx: list = [bsel, slice(None), slice(None), slice(None)]
+        idx[1 + FACE_AXIS[f]] = 0 if FACE_SIDE[f] == 0 else n - 1
+        fa = ids[tuple(idx)].reshape(bsel.size, n * n)  # [a, b] (remaining axes in order)
+        bfaces.append(np.take(fa, qlin_t if FACE_INWARD[f] else qlin, axis=1).reshape(-1, (p + 1) ** 2))
+        btags.append(np.repeat(tags[bsel, f].astype(np.int32), n_el**2))
     cell_block = np.repeat(np.arange(nb, dtype=np.int32), n_el**3)
-    bf = np.concatenate(bfaces) if bfaces else np.zeros((0, (p + 1) ** 2), dtype=dtype)
+    bf = np.concatenate(bfaces) if bfaces else np.zeros((0, (p + 1) ** 2), dtype=ids.dtype)
     bt = np.concatenate(btags) if btags else np.zeros(0, dtype=np.int32)
     report("connectivity", 1.0)
-    return np.concatenate(cells).astype(dtype, copy=False), cell_block, bf.astype(dtype, copy=False), bt
+    return cells, cell_block, bf, bt

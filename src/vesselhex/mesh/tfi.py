@@ -52,24 +52,26 @@ def quad_coons(edges: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
            E3 (a=0, along b), each running in + direction of its axis; corners must agree.
     r, s: (nf, n, n) or (n, n) blending parameters of node (i, j) (see quad_parameters).
     Returns (nf, n, n, d) indexed [f, i, j]; boundary nodes reproduce the edges.
+    (The result is a view of a coordinate-first array: numpy is much faster with the long node
+    axis innermost than with the 3 coordinates innermost.)
     """
-    e0, e1, e2, e3 = (edges[:, q] for q in range(4))
-    r = np.broadcast_to(r, (edges.shape[0],) + r.shape[-2:])[..., None]
-    s = np.broadcast_to(s, (edges.shape[0],) + s.shape[-2:])[..., None]
-    p00 = e0[:, None, None, 0]
-    p10 = e0[:, None, None, -1]
-    p01 = e2[:, None, None, 0]
-    p11 = e2[:, None, None, -1]
-    x = (1.0 - s) * e0[:, :, None] + s * e2[:, :, None]
-    x += (1.0 - r) * e3[:, None, :] + r * e1[:, None, :]
-    x -= (1.0 - r) * (1.0 - s) * p00 + r * (1.0 - s) * p10 + r * s * p11 + (1.0 - r) * s * p01
-    out = x
-    # Reproduce boundary curves bit-exactly (the blend is exact only up to rounding).
-    out[:, :, 0] = e0
-    out[:, :, -1] = e2
-    out[:, 0, :] = e3
-    out[:, -1, :] = e1
-    return out
+    nf, _, n, d = edges.shape
+    e = np.moveaxis(edges, -1, 0)  # (d, nf, 4, n)
+    e0, e1, e2, e3 = (np.ascontiguousarray(e[:, :, q]) for q in range(4))  # (d, nf, n)
+    r = np.broadcast_to(r, (nf, n, n))
+    s = np.broadcast_to(s, (nf, n, n))
+    p00, p10 = e0[:, :, :1, None], e0[:, :, -1:, None]
+    p01, p11 = e2[:, :, :1, None], e2[:, :, -1:, None]
+    # (1-s) E0(i) + s E2(i) + (1-r) E3(j) + r E1(j) - bilinear(corners)
+    x = e0[:, :, :, None] + s * (e2 - e0)[:, :, :, None]
+    x += e3[:, :, None, :] + r * (e1 - e3)[:, :, None, :]
+    x -= p00 + r * (p10 - p00) + s * (p01 - p00) + (r * s) * (p11 - p10 - p01 + p00)
+    # Reproduce the boundary curves bit-exactly (the blend is exact only up to rounding).
+    x[:, :, :, 0] = e0
+    x[:, :, :, -1] = e2
+    x[:, :, 0, :] = e3
+    x[:, :, -1, :] = e1
+    return np.moveaxis(x, 0, -1)
 
 
 def hex_interior(faces: list[np.ndarray], r: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -79,36 +81,47 @@ def hex_interior(faces: list[np.ndarray], r: np.ndarray, s: np.ndarray, t: np.nd
            zeta=1, each indexed by the two remaining block axes in increasing order ([j,k], [i,k], [i,j]).
            Edges and corners are taken from the faces (they must agree where faces meet).
     r, s, t: (nb, n) blending parameters along xi, eta, zeta.
-    Returns (nb, n-2, n-2, n-2, d) indexed [b, i, j, k] for the interior nodes 1..n-2.
-
-    Implementation: P_xi + P_eta (I - P_xi) + P_zeta (I - P_xi)(I - P_eta); the residuals are
-    evaluated on the faces only, so the work is one pass over the interior.
+    Returns (nb, n-2, n-2, n-2, d) indexed [b, i, j, k] for the interior nodes 1..n-2: a view of a
+    C-contiguous (d, nb, k, j, i) array (see hex_interior_kji).
     """
-    fi0, fi1, fj0, fj1, fk0, fk1 = faces
-    ri, rr = 1.0 - r, r  # (nb, n)
-    si, ss = 1.0 - s, s
-    ti, tt = 1.0 - t, t
-    w = lambda v: v[:, 1:-1, None]  # noqa: E731  interior blend weights as (nb, m, 1)
+    return hex_interior_kji(faces, r, s, t).transpose(1, 4, 3, 2, 0)
 
-    # eta faces [i, k]: residual after xi-interpolation
-    def res_xi_on(face):  # face indexed [i, *]
-        return face - ri[:, :, None, None] * face[:, :1] - rr[:, :, None, None] * face[:, -1:]
 
-    dj0 = res_xi_on(fj0)[:, 1:-1, 1:-1]  # (nb, m, m, d) [i, k]
-    dj1 = res_xi_on(fj1)[:, 1:-1, 1:-1]
-    dk0 = res_xi_on(fk0)  # [i, j]
-    dk1 = res_xi_on(fk1)
-    # then eta-interpolation residual on zeta faces
-    dk0 = (dk0 - si[:, None, :, None] * dk0[:, :, :1] - ss[:, None, :, None] * dk0[:, :, -1:])[:, 1:-1, 1:-1]
-    dk1 = (dk1 - si[:, None, :, None] * dk1[:, :, :1] - ss[:, None, :, None] * dk1[:, :, -1:])[:, 1:-1, 1:-1]
+def hex_interior_kji(faces: list[np.ndarray], r: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """As hex_interior, but returns the C-contiguous (d, nb, m, m, m) array indexed [d, b, k, j, i]
+    (i fastest: the order of the block-interior node range).
 
-    m = fi0.shape[1] - 2
-    # [b, i, j, k, d]
-    x = w(ri)[:, :, :, None, None] * fi0[:, None, 1:-1, 1:-1]
-    x += w(rr)[:, :, :, None, None] * fi1[:, None, 1:-1, 1:-1]
-    x += w(si)[:, None, :, :, None] * dj0[:, :, None]
-    x += w(ss)[:, None, :, :, None] * dj1[:, :, None]
-    x += w(ti)[:, None, None, :, 0, None] * dk0[:, :, :, None]
-    x += w(tt)[:, None, None, :, 0, None] * dk1[:, :, :, None]
-    assert x.shape[1:4] == (m, m, m)
+    P_xi + P_eta (I - P_xi) + P_zeta (I - P_xi)(I - P_eta): the residuals are evaluated on the faces
+    only, so the 3-D work is three rank-one updates of the interior.
+    """
+    fi0, fi1, fj0, fj1, fk0, fk1 = (np.moveaxis(f, -1, 0) for f in faces)  # (d, nb, n, n)
+    rc = r[None, :, :, None]  # weight along the first face axis (i) of eta / zeta faces
+
+    def res_xi(face):  # face [d, b, i, *]: residual after interpolation along i
+        return face - face[:, :, :1] - rc * (face[:, :, -1:] - face[:, :, :1])
+
+    dj0, dj1 = res_xi(fj0), res_xi(fj1)  # [d, b, i, k]
+    dk0, dk1 = res_xi(fk0), res_xi(fk1)  # [d, b, i, j]
+    sc = s[None, :, None, :]
+    dk0 = dk0 - dk0[:, :, :, :1] - sc * (dk0[:, :, :, -1:] - dk0[:, :, :, :1])
+    dk1 = dk1 - dk1[:, :, :, :1] - sc * (dk1[:, :, :, -1:] - dk1[:, :, :, :1])
+
+    inner = slice(1, -1)
+    tr = lambda a: np.ascontiguousarray(a[:, :, inner, inner].transpose(0, 1, 3, 2))  # noqa: E731
+    # interior face arrays, transposed to [d, b, k, j] / [d, b, k, i] / [d, b, j, i]
+    a_i0, a_i1 = tr(fi0), tr(fi1)
+    b_j0, b_j1 = tr(dj0), tr(dj1)
+    c_k0, c_k1 = tr(dk0), tr(dk1)
+    d, nb, m = a_i0.shape[0], a_i0.shape[1], a_i0.shape[2]
+    wr = r[None, :, None, None, 1:-1]
+    ws = s[None, :, None, 1:-1, None]
+    wt = t[None, :, 1:-1, None, None]
+    x = np.empty((d, nb, m, m, m))
+    tmp = np.empty_like(x)
+    np.multiply(wr, (a_i1 - a_i0)[..., None], out=x)
+    x += a_i0[..., None]
+    x += b_j0[:, :, :, None, :]
+    x += np.multiply(ws, (b_j1 - b_j0)[:, :, :, None, :], out=tmp)
+    x += c_k0[:, :, None]
+    x += np.multiply(wt, (c_k1 - c_k0)[:, :, None], out=tmp)
     return x
