@@ -15,6 +15,7 @@ nodes along the face sides) are drawn as edges.
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,10 @@ VTK_HEXAHEDRON = 12
 
 def _pv():
     """Import pyvista for off-screen use, or explain which extra is missing."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        # Headless: ask VTK for its EGL window first (it falls back to OSMesa when EGL is
+        # missing) instead of trying X and printing "bad X server connection".
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     try:
         import pyvista as pv
     except ImportError as exc:  # also raised when sys.modules["pyvista"] is None
