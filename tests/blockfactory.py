@@ -53,11 +53,14 @@ def cube_blocks(n: int, warp: float = 0.0) -> BlockStructure:
     )
 
 
-def cylinder_blocks(radius: float, length: float, n_sections: int, inner: float = 0.5) -> BlockStructure:
+def cylinder_blocks(
+    radius: float, length: float, n_sections: int, inner: float = 0.5, tilt: float = 0.0
+) -> BlockStructure:
     """O-grid cylinder along z: per slab an inner square (half-width inner*radius) and 4 ring blocks.
 
     Wall vertices on the circle; caps z=0 ('inlet', tag FACE_CAP0, normal -z) and z=length
     ('outlet_1', tag FACE_CAP0+1, normal +z). 5 * n_sections blocks, 8 * (n_sections + 1) vertices.
+    tilt != 0 puts the outlet cap in the plane z = length + tilt * x (sections scaled along z).
     """
     ang = np.pi / 4 + np.pi / 2 * np.arange(4)
     h = inner * radius
@@ -66,6 +69,7 @@ def cylinder_blocks(radius: float, length: float, n_sections: int, inner: float 
     sec = np.concatenate([sq, wall])  # (8, 2): 0-3 square, 4-7 wall, counter-clockwise
     z = np.linspace(0.0, length, n_sections + 1)
     v = np.concatenate([np.column_stack([sec, np.full(8, zk)]) for zk in z])
+    v[:, 2] += tilt * v[:, 0] * v[:, 2] / length
     hexes, tags = [], []
     for k in range(n_sections):
         b, t = 8 * k, 8 * (k + 1)
@@ -85,7 +89,7 @@ def cylinder_blocks(radius: float, length: float, n_sections: int, inner: float 
         vertex_scale=np.full(v.shape[0], float(radius)),
         block_branch=np.zeros(nb, dtype=np.int32),
         cap_centre=np.array([[0.0, 0.0, 0.0], [0.0, 0.0, length]]),
-        cap_normal=np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]),
+        cap_normal=np.array([[0.0, 0.0, -1.0], [-tilt, 0.0, 1.0]]) / np.array([[1.0], [np.hypot(1, tilt)]]),
         cap_radius=np.array([radius, radius], dtype=float),
         cap_names=["inlet", "outlet_1"],
     )

@@ -143,7 +143,7 @@ def test_coons_and_hex_tfi_reproduce_affine_maps_with_graded_parameters():
 
 
 # ---------------------------------------------------------------- numbering and conformity
-@pytest.mark.parametrize("order,n_el", [(1, 2), (2, 2), (3, 1), (3, 2)])
+@pytest.mark.parametrize("order,n_el", [(1, 1), (1, 2), (2, 2), (3, 1), (3, 2)])
 @pytest.mark.parametrize("case", ["cube", "cylinder"])
 def test_conformity_node_count_and_unique_nodes(case, order, n_el):
     if case == "cube":
@@ -210,6 +210,18 @@ def test_wall_on_surface_caps_planar_and_positive_jacobian(order):
     assert np.abs(mesh.points[c1, 2] - L).max() <= 1e-12 * L
     nodes = np.linspace(0, 1, order + 1)
     assert jacobian_dets(mesh, nodes).min() > 0
+
+
+def test_rim_nodes_stay_in_a_tilted_cap_plane():
+    tilt = 0.4
+    blocks = shuffle_blocks(cylinder_blocks(R, L, 2, tilt=tilt), seed=11)
+    mesh = generate_mesh(blocks, cylinder_surface(R), order=3, n_el=2)
+    c1 = np.unique(mesh.bfaces[mesh.bface_tag == FACE_CAP0 + 1])
+    x = mesh.points[c1]
+    assert np.abs(x[:, 2] - L - tilt * x[:, 0]).max() <= 1e-12 * L
+    w = np.unique(mesh.bfaces[mesh.bface_tag == FACE_WALL])
+    assert np.abs(np.hypot(*mesh.points[w, :2].T) - R).max() <= 1e-9 * R
+    assert jacobian_dets(mesh, np.linspace(0, 1, 4)).min() > 0
 
 
 def test_warped_cube_positive_jacobian_at_nodes():

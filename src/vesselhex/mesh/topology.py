@@ -151,6 +151,9 @@ def _check_input(blocks: BlockStructure) -> tuple[np.ndarray, np.ndarray]:
         raise MeshingError(f"block hexes must have shape (nb, 8), got {hexes.shape}")
     if tags.shape != (hexes.shape[0], 6):
         raise MeshingError(f"face_tags must have shape ({hexes.shape[0]}, 6), got {tags.shape}")
+    verts = np.asarray(blocks.vertices)
+    if verts.ndim != 2 or verts.shape[1] != 3 or not np.all(np.isfinite(verts)):
+        raise MeshingError("block vertices must be a finite (nv, 3) array")
     if hexes.shape[0] == 0:
         raise MeshingError("the block structure has no blocks")
     if hexes.min() < 0 or hexes.max() >= nv:
