@@ -113,3 +113,155 @@ def test_degenerate_input(pts):
 def test_bad_method():
     with pytest.raises(OptionError):
         mvee(np.eye(3)[:, :2], method="simplex")
+
+
+# ----------------------------------------------------------------------------- plane sections
+from vesselhex.sections import lumen_boundary, plane_frame, plane_section, section_ellipse  # noqa: E402
+
+
+def _tube(R: float, L: float, n: int, m: int, shift=(0.0, 0.0, 0.0), capped: bool = True):
+    """Closed, outward-oriented cylinder along z (radius R, length L, n around, m rings)."""
+    th = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    z = np.linspace(-L / 2, L / 2, m)
+    V = np.stack([np.tile(R * np.cos(th), m), np.tile(R * np.sin(th), m), np.repeat(z, n)], axis=1)
+    i = np.arange(m - 1)[:, None] * n
+    j = np.arange(n)[None, :]
+    jn = (j + 1) % n
+    a, b, c, d = (i + j).ravel(), (i + jn).ravel(), (i + n + jn).ravel(), (i + n + j).ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    if capped:
+        V = np.vstack([V, [0, 0, -L / 2], [0, 0, L / 2]])
+        c0, c1 = len(V) - 2, len(V) - 1
+        j, jn = j.ravel(), jn.ravel()
+        F = np.concatenate([F, np.stack([np.full(n, c0), jn, j], 1), np.stack([np.full(n, c1), (m - 1) * n + j, (m - 1) * n + jn], 1)])
+    return V + np.asarray(shift), F
+
+
+def _torus(Rc: float, r: float, n: int, m: int):
+    u = np.linspace(0, 2 * np.pi, m, endpoint=False)
+    v = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    U, W = np.meshgrid(u, v, indexing="ij")
+    V = np.stack([(Rc + r * np.cos(W)) * np.cos(U), (Rc + r * np.cos(W)) * np.sin(U), r * np.sin(W)], -1).reshape(-1, 3)
+    i = np.arange(m)[:, None]
+    j = np.arange(n)[None, :]
+    idx = lambda a, b: ((a % m) * n + (b % n)).ravel()  # noqa: E731
+    F = np.concatenate([np.stack([idx(i, j), idx(i + 1, j), idx(i + 1, j + 1)], 1), np.stack([idx(i, j), idx(i + 1, j + 1), idx(i, j + 1)], 1)])
+    return V, F
+
+
+def _signed_volume(V, F):
+    return np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0
+
+
+def test_mesh_helpers_are_outward():
+    V, F = _tube(2.0, 20.0, 64, 20)
+    assert _signed_volume(V, F) > 0
+    V, F = _torus(5.0, 1.0, 32, 64)
+    assert _signed_volume(V, F) > 0
+
+
+@pytest.mark.parametrize("angle", [0.0, 15.0, 30.0, 45.0, 60.0])
+def test_oblique_cylinder_cut_is_ellipse(angle):
+    R = 2.0
+    V, F = _tube(R, 30.0, 256, 60)
+    a = np.radians(angle)
+    normal = np.array([np.sin(a) * np.cos(0.4), np.sin(a) * np.sin(0.4), np.cos(a)])
+    origin = np.array([0.05, -0.03, 0.37])
+    loops = plane_section(V, F, origin, normal)
+    assert len(loops) == 1
+    # every point is on the plane and on the cylinder wall (up to the chord sagitta)
+    p = loops[0]
+    np.testing.assert_allclose((p - origin) @ normal, 0.0, atol=1e-12)
+    rad = np.hypot(p[:, 0], p[:, 1])
+    assert np.all(rad <= R + 1e-12) and np.all(rad >= R * np.cos(np.pi / 256) - 1e-12)
+    centre, semi, axes3d, bnd = section_ellipse(V, F, origin, normal)
+    np.testing.assert_allclose(semi, [R / np.cos(a), R], rtol=1e-3)
+    np.testing.assert_allclose(axes3d @ normal, 0.0, atol=1e-9)
+    np.testing.assert_allclose(axes3d @ axes3d.T, np.eye(2), atol=1e-9)
+    # the ellipse centre is on the cylinder axis
+    np.testing.assert_allclose(centre[:2], 0.0, atol=1e-3)
+    if angle > 10:  # major axis along the tilt direction, projected into the plane
+        tilt = np.array([np.cos(0.4), np.sin(0.4), 0.0])
+        tilt -= (tilt @ normal) * normal
+        assert abs(axes3d[0] @ tilt / np.linalg.norm(tilt)) > 1 - 1e-6
+    # boundary3d is counter-clockwise about the normal
+    rel = bnd - centre
+    assert np.einsum("ij,j->", np.cross(rel, np.roll(rel, -1, axis=0)), normal) > 0
+
+
+def test_against_vtk_cutter():
+    pv = pytest.importorskip("pyvista")
+    V, F = _torus(5.0, 1.5, 48, 96)
+    normal = np.array([0.3, 1.0, 0.2])
+    origin = np.array([0.2, 0.1, 0.3])
+    loops = plane_section(V, F, origin, normal)
+    mesh = pv.PolyData(V, np.hstack([np.full((len(F), 1), 3), F]).ravel())
+    cut = mesh.slice(normal=normal, origin=origin)
+    lines = cut.lines.reshape(-1, 3)[:, 1:]
+    vtk_len = np.linalg.norm(cut.points[lines[:, 0]] - cut.points[lines[:, 1]], axis=1).sum()
+    ours = sum(np.linalg.norm(q - np.roll(q, -1, axis=0), axis=1).sum() for q in loops)
+    assert len(loops) == 2 == np.unique(cut.connectivity()["RegionId"]).size
+    assert ours == pytest.approx(vtk_len, rel=1e-9)
+
+
+def test_torus_and_two_tubes_give_two_loops():
+    V, F = _torus(5.0, 1.0, 48, 96)
+    loops = plane_section(V, F, [0, 0, 0], [0, 1, 0])  # plane through the torus axis
+    assert len(loops) == 2
+    for q in loops:
+        c = q.mean(axis=0)
+        assert abs(np.hypot(c[0], c[2]) - 5.0) < 0.05
+    # two separate tubes: lumen_boundary picks the one around the origin
+    V1, F1 = _tube(1.0, 10.0, 64, 10)
+    V2, F2 = _tube(2.0, 10.0, 64, 10, shift=(6.0, 0.0, 0.0))
+    V = np.vstack([V1, V2])
+    F = np.vstack([F1, F2 + len(V1)])
+    loops = plane_section(V, F, [0, 0, 0.1], [0, 0, 1])
+    assert len(loops) == 2
+    p2, frame = lumen_boundary(V, F, [6.0, 0.0, 0.1], [0, 0, 1])
+    pts = [6.0, 0.0, 0.1] + p2 @ frame
+    assert np.all(np.abs(np.hypot(pts[:, 0] - 6.0, pts[:, 1]) - 2.0) < 0.01)
+    # origin outside both: the nearest loop
+    p2, frame = lumen_boundary(V, F, [3.5, 0.0, 0.1], [0, 0, 1])
+    pts = [3.5, 0.0, 0.1] + p2 @ frame
+    assert np.all(pts[:, 0] > 3.5)
+
+
+def test_plane_through_vertices():
+    V, F = _tube(1.0, 10.0, 40, 11)  # rings at integer z
+    loops = plane_section(V, F, [0, 0, 0.0], [0, 0, 1])
+    assert len(loops) == 1
+    p = loops[0]
+    assert p.shape[0] == 40  # each ring vertex once, no duplicates
+    np.testing.assert_allclose(np.hypot(p[:, 0], p[:, 1]), 1.0, atol=1e-12)
+
+
+def test_open_surface_and_misses():
+    V, F = _tube(1.0, 10.0, 40, 11, capped=False)
+    with pytest.raises(InputError):
+        plane_section(V, F, [0, 0, 0], [1, 0, 0])  # cuts along the open tube
+    chains = plane_section(V, F, [0, 0, 0], [1, 0, 0], allow_open=True)
+    assert len(chains) == 2
+    assert plane_section(V, F, [0, 0, 100], [0, 0, 1]) == []
+    with pytest.raises(InputError):
+        lumen_boundary(V, F, [0, 0, 100], [0, 0, 1])
+    with pytest.raises(InputError):
+        plane_section(V, F, [0, 0, 0], [0, 0, 0])
+
+
+def test_inconsistent_orientation_is_reported():
+    V, F = _tube(1.0, 10.0, 40, 11)
+    F = F.copy()
+    F[5] = F[5, ::-1]
+    z = V[F[5], 2].mean()
+    with pytest.raises(InputError):
+        plane_section(V, F, [0, 0, z], [0, 0, 1])
+
+
+def test_plane_frame_right_handed():
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        n = rng.normal(size=3)
+        fr = plane_frame(n)
+        np.testing.assert_allclose(fr @ fr.T, np.eye(2), atol=1e-12)
+        assert np.linalg.det(np.vstack([fr, n / np.linalg.norm(n)])) == pytest.approx(1.0)
