@@ -325,3 +325,35 @@ def test_failed_projection_raises_with_block_ids():
     s = _FailingCylinder(np.zeros(3), np.array([0, 0, 1.0]), R)
     with pytest.raises(MeshingError, match=r"did not converge for \d+ .* in blocks \d"):
         generate_mesh(blocks, s, order=2, n_el=2)
+
+
+# ---------------------------------------------------------------- outside oracle: gmsh
+def test_gmsh_agrees_valid_elements_and_volume():
+    """gmsh (node order from its own getElementProperties) bounds det J from below by Bezier
+    coefficients and integrates the volume; both must agree with this mesh and the helpers above."""
+    gmsh = pytest.importorskip("gmsh")
+    order = 3
+    mesh = generate_mesh(shuffle_blocks(cylinder_blocks(R, L, 2), seed=2), cylinder_surface(R),
+                         order=order, n_el=2)
+    etype = 92
+    gmsh.initialize(["-nopopup"])
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("check")
+        props = gmsh.model.mesh.getElementProperties(etype)
+        ref = np.asarray(props[4]).reshape(-1, 3)  # gmsh reference coords in [-1, 1]^3
+        g = np.rint((ref + 1) / 2 * order).astype(int)
+        perm = g[:, 0] + (order + 1) * g[:, 1] + (order + 1) ** 2 * g[:, 2]
+        tag = gmsh.model.addDiscreteEntity(3)
+        gmsh.model.mesh.addNodes(3, tag, np.arange(1, mesh.n_points + 1), mesh.points.ravel())
+        etags = np.arange(1, mesh.n_cells + 1)
+        gmsh.model.mesh.addElements(3, tag, [etype], [etags], [(mesh.cells[:, perm] + 1).ravel()])
+        q = np.asarray(gmsh.model.mesh.getElementQualities(etags, "minDetJac"))
+        assert q.min() > 0
+        lc, w = gmsh.model.mesh.getIntegrationPoints(etype, "Gauss8")
+        det = np.asarray(gmsh.model.mesh.getJacobians(etype, lc, tag=tag)[1])
+        vol_gmsh = float(np.sum(det.reshape(mesh.n_cells, -1) * np.asarray(w)))
+    finally:
+        gmsh.finalize()
+    assert vol_gmsh == pytest.approx(volume(mesh), rel=1e-10)
+    assert vol_gmsh == pytest.approx(np.pi * R * R * L, rel=2e-3)
