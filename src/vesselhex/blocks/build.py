@@ -31,6 +31,9 @@ from vesselhex.implicit.projection import ray_to_surface
 from vesselhex.skeleton.graph import Skeleton
 
 
+_DEBUG = False
+
+
 @dataclass
 class BlockOptions:
     """Parameters of the block structure (lengths in local vessel radii).
@@ -399,9 +402,10 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
                 sin = max(np.sqrt(1 - cos * cos), 0.05)
                 geo = max(geo, (r_j + r_i * cos) / sin)
             other_end = paths[b][-1] if end == 0 else paths[b][0]
-            tmax = (0.45 if deg[other_end] == 3 else 0.9) * pl.length
+            tmax = (0.5 if deg[other_end] == 3 else 0.9) * pl.length
             t0 = min(max(0.5 * r_i, geo), tmax)
-            ts = np.unique(np.clip(t0 + 0.15 * r_i * np.arange(40), None, tmax))
+            step = max(0.15 * r_i, (tmax - t0) / 60.0)
+            ts = np.unique(np.clip(t0 + step * np.arange(61), None, tmax))
             queries.append(((b, end), pl, end == 1, ts, r_i, tmax))
     if not queries:
         return out
@@ -431,7 +435,56 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
                           f"cross-section found along a branch within {tmax:.3g}; mesh quality may suffer",
                           stacklevel=3)
         out[key] = float(min(t_clean + opt.margin * r_i, tmax))
+    _separate_footprints(out, lines, paths, jinfo, deg, opt)
     return out
+
+
+def _separate_footprints(D, lines, paths, jinfo, deg, opt, kappa: float = 0.85, max_iter: int = 80):
+    """Push first sections out along their branches until, around each junction's reference line,
+    consecutive half-sections do not overlap: atan(r_i / D_i) + atan(r_j / D_j) <= kappa * sector_ij.
+    (The half-tube between branches i and j sweeps that sector; overlapping halves would fold it.)"""
+    def tmax_of(b, end):
+        other = paths[b][-1] if end == 0 else paths[b][0]
+        return (0.5 if deg[other] == 3 else 0.9) * lines[b].length
+
+    def radius_at(b, end, t):
+        pl = lines[b]
+        return float(pl.at(np.array([t if end == 0 else pl.length - t]))[1][0])
+
+    def effective(b, end):
+        pl = lines[b]
+        other = (b, 1 - end)
+        if other in D:
+            da, db = D[(b, end)], D[other]
+            gap = opt.min_gap * 0.5 * (pl.r[0] + pl.r[-1])
+            if da + db + gap > pl.length:
+                return pl.length * da / (da + db)
+        return D[(b, end)]
+
+    for _ in range(max_iter):
+        changed = False
+        for info in jinfo:
+            order = [int(s) for s in info["order"]]
+            for k in range(len(order)):
+                si, sj = order[k], order[(k + 1) % len(order)]
+                sector = (info["ang"][sj] - info["ang"][si]) % (2 * np.pi)
+                ends = [info["branch_end"][si], info["branch_end"][sj]]
+                foot = []
+                for (b, end) in ends:
+                    t = effective(b, end)
+                    foot.append(np.arctan2(radius_at(b, end, t), t))
+                if foot[0] + foot[1] <= kappa * sector:
+                    continue
+                # grow the branch with the larger footprint that still has room
+                for idx in np.argsort(foot)[::-1]:
+                    b, end = ends[idx]
+                    cap = tmax_of(b, end)
+                    if D[(b, end)] < cap * (1 - 1e-9):
+                        D[(b, end)] = min(cap, 1.08 * D[(b, end)] + 0.02 * radius_at(b, end, D[(b, end)]))
+                        changed = True
+                        break
+        if not changed:
+            break
 
 
 def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2, sec_rad, R, v0):
@@ -487,12 +540,17 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
         allv = sec_v.reshape(-1, 3)
         a_i = ang(allv[hi[T.W2]] - M)
         a_j = ang(allv[hj[T.W2]] - M)
+        if _DEBUG:
+            print("J", info["point"], "k", k, "slots", slots, "u-ang", np.round(info["ang"][slots], 3),
+                  "sec-ang", [round(ang(sec_v[s_, 4] - M), 3) for s_ in secs], "apex", round(a_i, 3), round(a_j, 3))
         delta = (a_j - a_i) % (2 * np.pi)
         phi = a_i + 0.5 * delta
         w = np.cos(phi) * b0 + np.sin(phi) * b1
         t2, h2 = _rays(surface, M[None], w[None], np.array([reach]))
         if not h2[0]:
-            raise MeshingError(f"bifurcation at {np.round(Xp, 3).tolist()}: middle section does not reach the wall")
+            raise MeshingError(f"bifurcation at {np.round(Xp, 3).tolist()}: middle section does not reach the wall"
+                               f" (value at centre {float(surface.value(M[None])[0]):.3g}, reach {reach:.3g}, "
+                               f"angles {a_i:.3f} {a_j:.3f})")
         W2 = M + t2[0] * w
         mids = []
         for A, B in ((top, W2), (W2, bot)):
