@@ -24,7 +24,7 @@ from vesselhex.mesh.topology import (
     FACE_INWARD,
     FACE_SIDE,
     Topology,
-    _ids,
+    format_ids,
     block_node_ids,
     build_topology,
 )
@@ -169,7 +169,7 @@ class _Projector:
             worst = np.nanmax(np.where(bad, res, -np.inf))
             raise MeshingError(
                 f"projection onto the surface did not converge for {int(bad.sum())} of {bad.size} {what} "
-                f"(worst residual {worst:.3g} x local radius) in blocks {_ids(blocks)}"
+                f"(worst residual {worst:.3g} x local radius) in blocks {format_ids(blocks)}"
             )
         return out
 

@@ -161,11 +161,11 @@ def _check_input(blocks: BlockStructure) -> tuple[np.ndarray, np.ndarray]:
     s = np.sort(hexes, axis=1)
     bad = np.flatnonzero(np.any(s[:, 1:] == s[:, :-1], axis=1))
     if bad.size:
-        raise MeshingError(f"{bad.size} degenerate block(s) with a repeated corner: blocks {_ids(bad)}")
+        raise MeshingError(f"{bad.size} degenerate block(s) with a repeated corner: blocks {format_ids(bad)}")
     return hexes.astype(np.int64), tags.astype(np.int64)
 
 
-def _ids(a: np.ndarray, k: int = 10) -> str:
+def format_ids(a: np.ndarray, k: int = 10) -> str:
     a = np.unique(np.asarray(a))
     s = ", ".join(str(int(x)) for x in a[:k])
     return s + (f", ... ({a.size} in all)" if a.size > k else "")
@@ -219,7 +219,7 @@ def build_topology(blocks: BlockStructure) -> Topology:
     over = np.flatnonzero(fcount > 2)
     if over.size:
         bad = loc_block[np.isin(finv, over)]
-        raise MeshingError(f"{over.size} face(s) shared by more than two blocks: blocks {_ids(bad)}")
+        raise MeshingError(f"{over.size} face(s) shared by more than two blocks: blocks {format_ids(bad)}")
     # All local faces mapped to the same global face must agree on its canonical corners.
     faces = np.empty((nf, 4), dtype=np.int64)
     faces[finv] = canon
@@ -227,26 +227,26 @@ def build_topology(blocks: BlockStructure) -> Topology:
     if mism.any():
         raise MeshingError(
             f"{int(mism.sum())} block face(s) share four vertices with another face in a twisted order: "
-            f"blocks {_ids(loc_block[mism])}"
+            f"blocks {format_ids(loc_block[mism])}"
         )
     ltag = tags.ravel()
     bound = fcount[finv] == 1
     bad = bound & (ltag == FACE_INTERIOR)
     if bad.any():
         raise MeshingError(
-            f"{int(bad.sum())} boundary block face(s) tagged interior: blocks {_ids(loc_block[bad])}"
+            f"{int(bad.sum())} boundary block face(s) tagged interior: blocks {format_ids(loc_block[bad])}"
         )
     bad = ~bound & (ltag != FACE_INTERIOR)
     if bad.any():
         raise MeshingError(
             f"{int(bad.sum())} interior block face(s) (shared by two blocks) tagged as boundary: "
-            f"blocks {_ids(loc_block[bad])}"
+            f"blocks {format_ids(loc_block[bad])}"
         )
     bad = (ltag != FACE_INTERIOR) & (ltag != FACE_WALL) & (ltag < FACE_CAP0)
     ncap = int(np.asarray(blocks.cap_normal).reshape(-1, 3).shape[0])
     bad |= ltag >= FACE_CAP0 + ncap
     if bad.any():
-        raise MeshingError(f"{int(bad.sum())} block face(s) with an unknown tag: blocks {_ids(loc_block[bad])}")
+        raise MeshingError(f"{int(bad.sum())} block face(s) with an unknown tag: blocks {format_ids(loc_block[bad])}")
     face_tag = np.zeros(nf, dtype=np.int32)
     face_tag[finv] = ltag
     face_blocks = np.full((nf, 2), -1, dtype=np.int64)
