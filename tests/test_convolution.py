@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 from scipy.integrate import quad
+from scipy.optimize import brentq
 
 import vesselhex.implicit.convolution as conv
 from vesselhex.errors import InputError, OptionError
@@ -43,13 +44,20 @@ def t_skeleton(R=1.0) -> Skeleton:
 
 
 def quad_field(a, b, r0, r1, kappa, x):
-    """Field and gradient of one segment by adaptive quadrature (the definition, not the code)."""
+    """Field and gradient of one segment by adaptive quadrature (the definition, not the code).
+
+    The support ends are found by brentq on a fine sampling so that quad never has to resolve
+    the gradient integrand's C1 kinks there (it would lose ~1e-10 of accuracy)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     L = np.linalg.norm(b - a)
     e = (b - a) / L
 
     def lam(t):
         return kappa * (r0 + (r1 - r0) * t / L)
+
+    def excess(t):
+        g = x - (a + t * e)
+        return g @ g - lam(t) ** 2
 
     def f(t, comp):
         g = x - (a + t * e)
@@ -60,8 +68,17 @@ def quad_field(a, b, r0, r1, kappa, x):
             return 35 / 16 * (1 - q) ** 3 / lam(t)
         return -105 / 8 * (1 - q) ** 2 * g[comp] / lam(t) ** 3
 
-    kw = dict(epsabs=0.0, epsrel=1e-13, limit=400)
-    return quad(f, 0, L, args=(-1,), **kw)[0], np.array([quad(f, 0, L, args=(c,), **kw)[0] for c in range(3)])
+    ts = np.linspace(0.0, L, 2001)
+    ex = np.array([excess(t) for t in ts])
+    cuts = [0.0] + [brentq(excess, ts[i], ts[i + 1], xtol=1e-15, rtol=1e-15)
+                    for i in np.flatnonzero(np.sign(ex[:-1]) * np.sign(ex[1:]) < 0)] + [L]
+    kw = dict(epsabs=0.0, epsrel=2e-14, limit=200)
+    F, G = 0.0, np.zeros(3)
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        if excess(0.5 * (lo + hi)) <= 0:
+            F += quad(f, lo, hi, args=(-1,), **kw)[0]
+            G += [quad(f, lo, hi, args=(c,), **kw)[0] for c in range(3)]
+    return F, G
 
 
 def test_protocol():
@@ -71,7 +88,8 @@ def test_protocol():
 @pytest.mark.filterwarnings("ignore::scipy.integrate.IntegrationWarning")
 @pytest.mark.parametrize(
     "r0,r1,L",
-    [(1.0, 1.0, 5.0), (2.0, 1.0, 10.0), (1.0, 1.3, 2.0), (0.5, 2.0, 1.5), (1.0, 3.0, 0.6)],
+    [(1.0, 1.0, 5.0), (2.0, 1.0, 10.0), (1.0, 1.05, 3.0), (1.0, 1.3, 2.0), (1.0, 0.2, 3.0),
+     (0.5, 2.0, 1.5), (1.0, 3.0, 0.6)],
 )
 def test_field_and_gradient_match_quadrature(r0, r1, L):
     # last cases taper faster than lam grows with arc length (|dlam/dt| > 1): two support pieces
@@ -85,8 +103,8 @@ def test_field_and_gradient_match_quadrature(r0, r1, L):
     nonzero = 0
     for i in range(len(x)):
         fq, gq = quad_field(a, b, r0, r1, cs.kappa, x[i])
-        assert abs(F[i] - fq) <= 1e-11 * max(fq, 1e-3), (i, F[i], fq)
-        assert np.abs(G[i] - gq).max() <= 1e-10 * max(np.abs(gq).max(), 1e-3), (i, G[i], gq)
+        assert abs(F[i] - fq) <= 1e-12 * max(fq, 1e-6), (i, F[i], fq)
+        assert np.abs(G[i] - gq).max() <= 1e-12 * max(np.abs(gq).max(), 1e-6), (i, G[i], gq)
         nonzero += fq > 1e-6
     assert nonzero >= 10
 

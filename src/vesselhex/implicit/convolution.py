@@ -23,11 +23,25 @@ from vesselhex.implicit.projection import _as_points, newton_project
 from vesselhex.skeleton.graph import Skeleton
 
 _CHUNK = 1 << 20  # query points per chunk (bounds temporary memory to ~100 MB)
-_N_GAUSS = 12  # Gauss-Legendre nodes per piece of a tapering segment
-_Z_POLE = 3.0  # each piece's (mid -> pole) distance >= _Z_POLE half-lengths: error ~ (5.8)^-24
+# Gauss-Legendre for the tapering integrands (degree <= 6 numerators over lam(t)^7): nodes per piece
+# n = ceil(_GL_C / ln rho) + 5, rho the Bernstein radius of lam's root; measured on model integrands
+# to give <= 1e-15 relative error for every rho (needs n = 32 at z = 1.5, 15 at z = 4, 5 at z = 1e6).
+_Z_POLE = 4.0  # split so that each piece's (mid -> pole) distance is >= _Z_POLE half-lengths
+_N_MIN, _N_MAX = 5, 20
+_GL_C = 0.5 * (math.log(1e16) + 6.0 * math.log(16.0))
 _EXTEND = 2.0  # virtual terminal extension length, in units of the terminal's lam
 
-_GL_X, _GL_W = np.polynomial.legendre.leggauss(_N_GAUSS)
+
+def _gl_table() -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre rules for n = 0.._N_MAX packed in rows: nodes (N+1, N), weights (N+1, N)."""
+    X = np.zeros((_N_MAX + 1, _N_MAX))
+    W = np.zeros((_N_MAX + 1, _N_MAX))
+    for n in range(1, _N_MAX + 1):
+        X[n, :n], W[n, :n] = np.polynomial.legendre.leggauss(n)
+    return X, W
+
+
+_GL_X, _GL_W = _gl_table()
 
 
 def lambda_factor(level: float) -> float:
@@ -54,22 +68,29 @@ def _prim_g(u, r2):
 
 @nb.njit(cache=True)
 def _integrate_taper(al, be, t0, h2, l0, dl, glx, glw, want_grad):
-    """int over [al, be] of (1/lam)(1 - q/lam^2)^3 and of (1 - q/lam^2)^2/lam^3 * (1, t - t0)."""
+    """int over [al, be] of (1/lam)(1 - q/lam^2)^3 and of (1 - q/lam^2)^2/lam^3 * (1, t - t0).
+
+    The integrands are degree-6/7 polynomials over lam(t)^k with lam's root (the pole) at
+    tp = -l0/dl outside [0, L]: Gauss-Legendre converges like rho^(-2n), rho the Bernstein radius
+    of the pole (with a degree-dependent factor); split into k pieces so that the pole is at least
+    _Z_POLE half-lengths from each piece's middle, and pick n from rho."""
     hl = 0.5 * (be - al)
-    tp = -l0 / dl  # pole of 1/lam(t), outside [0, L]
+    tp = -l0 / dl
     dmin = min(abs(tp - al), abs(tp - be))
     k = int(math.ceil((_Z_POLE - 1.0) * hl / dmin))
     k = min(max(k, 1), 512)
     half = hl / k
+    z = 1.0 + dmin / half  # nearest piece: (mid -> pole) distance in half-lengths
+    ng = int(math.ceil(_GL_C / math.log(z + math.sqrt(z * z - 1.0)))) + 5
+    ng = min(max(ng, _N_MIN), _N_MAX)
     F = 0.0
     S1 = 0.0
     S2 = 0.0
-    ng = glx.shape[0]
     for p in range(k):
         mid = al + (2 * p + 1) * half
         for g in range(ng):
-            t = mid + half * glx[g]
-            w = half * glw[g]
+            t = mid + half * glx[ng, g]
+            w = half * glw[ng, g]
             lam = l0 + dl * t
             il2 = 1.0 / (lam * lam)
             dt = t - t0
@@ -217,6 +238,32 @@ def _nearest_kernel(px, starts, ends, cell_segs, a, e, L, out_seg, out_t, out_d2
         out_d2[i] = best
 
 
+@nb.njit(parallel=True, cache=True)
+def _ranges_kernel(px, origin, h, dims, keys, cstart, cend, out_s, out_e):
+    nk = keys.shape[0]
+    for i in nb.prange(px.shape[0]):
+        out_s[i] = 0
+        out_e[i] = 0
+        fx = (px[i, 0] - origin[0]) / h
+        fy = (px[i, 1] - origin[1]) / h
+        fz = (px[i, 2] - origin[2]) / h
+        # also rejects nan
+        if not (0.0 <= fx < dims[0] and 0.0 <= fy < dims[1] and 0.0 <= fz < dims[2]):
+            continue
+        key = int(fx) + dims[0] * (int(fy) + dims[1] * int(fz))
+        lo = 0
+        hi = nk
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if keys[mid] < key:
+                lo = mid + 1
+            else:
+                hi = mid
+        if lo < nk and keys[lo] == key:
+            out_s[i] = cstart[lo]
+            out_e[i] = cend[lo]
+
+
 # --------------------------------------------------------------------------- cell grid
 
 
@@ -265,24 +312,18 @@ class _CellGrid:
         first = np.ones(key.size, dtype=bool)
         first[1:] = (key[1:] != key[:-1]) | (sg[1:] != sg[:-1])
         key, sg = key[first], sg[first]
-        self.keys, self.start = np.unique(key, return_index=True)
-        self.end = np.append(self.start[1:], key.size)
+        self.keys, start = np.unique(key, return_index=True)
+        self.start = start.astype(np.int64)
+        self.end = np.append(self.start[1:], key.size).astype(np.int64)
         self.segs = np.ascontiguousarray(sg, dtype=np.int64)
 
     def ranges(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) -> start, end (n,) into self.segs of the candidate segments of each point."""
-        f = (x - self.origin) / self.h
-        ok = np.all(np.isfinite(f), axis=1)
-        ok &= np.all((f >= 0) & (f < self.dims), axis=1)
-        ijk = np.zeros(x.shape, dtype=np.int64)
-        ijk[ok] = np.floor(f[ok]).astype(np.int64)
-        key = ijk[:, 0] + self.dims[0] * (ijk[:, 1] + self.dims[1] * ijk[:, 2])
-        pos = np.searchsorted(self.keys, key)
-        pos = np.minimum(pos, self.keys.size - 1)
-        ok &= self.keys[pos] == key
-        start = np.where(ok, self.start[pos], 0)
-        end = np.where(ok, self.end[pos], 0)
-        return start, end
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        st = np.empty(x.shape[0], dtype=np.int64)
+        en = np.empty(x.shape[0], dtype=np.int64)
+        _ranges_kernel(x, self.origin, self.h, self.dims, self.keys, self.start, self.end, st, en)
+        return st, en
 
 
 # --------------------------------------------------------------------------- the surface
