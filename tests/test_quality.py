@@ -117,10 +117,11 @@ def test_inverted_high_order_element():
 
 def test_chunking_consistent(monkeypatch):
     m = structured_hex_mesh(4, 2, warp=0.5)
-    full = Q.jacobian_extremes(m)
+    full = Q.jacobian_extremes(m)  # compiled kernel
     monkeypatch.setattr(Q, "CHUNK", 5)
+    monkeypatch.setattr(Q, "USE_NUMBA", False)  # chunked numpy sum factorisation
     for a, b in zip(full, Q.jacobian_extremes(m)):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
 def test_summarize_histogram_report():

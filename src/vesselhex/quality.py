@@ -7,12 +7,14 @@ Jacobian ratio are dimensionless and independent of that choice.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
 from vesselhex.errors import InputError, OptionError
 from vesselhex.io.ordering import tensor_to_vtk_hex
 from vesselhex.mesh.hexmesh import HexMesh
 
 CHUNK = 8192  # elements per chunk: bounded memory for any mesh size
+USE_NUMBA = True  # compiled kernel for node samples; the numpy path (chunked) is the reference
 
 # For each corner (VTK/gmsh corner order) the three neighbours forming a right-handed frame.
 _CORNER_FRAMES = np.array([[1, 3, 4], [2, 0, 5], [3, 1, 6], [0, 2, 7],
@@ -85,15 +87,68 @@ def lagrange_matrices(p: int, x: np.ndarray | None = None) -> tuple[np.ndarray, 
 
 def _along(X: np.ndarray, M: np.ndarray, axis: int) -> np.ndarray:
     """Apply the 1-D matrix M (q, n) along tensor axis 0 (i), 1 (j) or 2 (k) of
-    X (c, nk, nj, ni, 3) by a plain matmul on a reshaped view."""
-    c, nk, nj, ni, _ = X.shape
+    X (3, c, nk, nj, ni) (component-major) by a plain matmul on a reshaped view."""
+    d, c, nk, nj, ni = X.shape
     if axis == 0:
-        return M @ X  # contracts ni
+        return X @ M.T  # contracts ni (last axis)
     if axis == 1:
-        Y = M @ X.reshape(c, nk, nj, ni * 3)
-        return Y.reshape(c, nk, -1, ni, 3)
-    Y = M @ X.reshape(c, nk, nj * ni * 3)
-    return Y.reshape(c, -1, nj, ni, 3)
+        return M @ X  # contracts nj (second to last)
+    Y = M @ X.reshape(d, c, nk, nj * ni)
+    return Y.reshape(d, c, -1, nj, ni)
+
+
+def _frame_measures(a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """a, b, c: (3, ...) component-major columns of J. Returns (det, scaled det)."""
+    det = (a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2])
+           + a[2] * (b[0] * c[1] - b[1] * c[0]))
+    den = np.sqrt((a * a).sum(0) * (b * b).sum(0) * (c * c).sum(0))
+    return det, np.divide(det, den, out=np.zeros_like(det), where=den > 0)
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def _nodes_kernel(points, cells, D, sj, dmin, dmax):  # pragma: no cover (compiled)
+    """Jacobian columns at the element's own nodes: dX/dxi at node (i, j, k) is
+    sum_m D[i, m] X[k, j, m] (and likewise along j, k); minimum scaled det, min/max det."""
+    n = D.shape[0]
+    for e in prange(cells.shape[0]):
+        X = np.empty((n, n, n, 3))
+        for k in range(n):
+            for j in range(n):
+                for i in range(n):
+                    q = cells[e, i + n * j + n * n * k]
+                    for d in range(3):
+                        X[k, j, i, d] = points[q, d]
+        smin = np.inf
+        mn = np.inf
+        mx = -np.inf
+        for k in range(n):
+            for j in range(n):
+                for i in range(n):
+                    a0 = a1 = a2 = b0 = b1 = b2 = c0 = c1 = c2 = 0.0
+                    for m in range(n):
+                        w = D[i, m]
+                        a0 += w * X[k, j, m, 0]
+                        a1 += w * X[k, j, m, 1]
+                        a2 += w * X[k, j, m, 2]
+                        w = D[j, m]
+                        b0 += w * X[k, m, i, 0]
+                        b1 += w * X[k, m, i, 1]
+                        b2 += w * X[k, m, i, 2]
+                        w = D[k, m]
+                        c0 += w * X[m, j, i, 0]
+                        c1 += w * X[m, j, i, 1]
+                        c2 += w * X[m, j, i, 2]
+                    det = (a0 * (b1 * c2 - b2 * c1) + a1 * (b2 * c0 - b0 * c2)
+                           + a2 * (b0 * c1 - b1 * c0))
+                    den = np.sqrt((a0 * a0 + a1 * a1 + a2 * a2) * (b0 * b0 + b1 * b1 + b2 * b2)
+                                  * (c0 * c0 + c1 * c1 + c2 * c2))
+                    s = det / den if den > 0 else 0.0
+                    smin = min(smin, s)
+                    mn = min(mn, det)
+                    mx = max(mx, det)
+        sj[e] = smin
+        dmin[e] = mn
+        dmax[e] = mx
 
 
 def _as_arrays(mesh_or_tuple) -> tuple[np.ndarray, np.ndarray, int]:
@@ -127,18 +182,22 @@ def jacobian_extremes(mesh_or_tuple, samples: str = "nodes"):
     sj = np.empty(ne)
     dmin = np.empty(ne)
     dmax = np.empty(ne)
+    if not interp and USE_NUMBA:
+        _nodes_kernel(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(cells),
+                      np.ascontiguousarray(D), sj, dmin, dmax)
+        return sj, dmin, dmax
     for lo in range(0, ne, CHUNK):
-        X = points[cells[lo:lo + CHUNK]].reshape(-1, n, n, n, 3)
+        X = np.moveaxis(points[cells[lo:lo + CHUNK]], -1, 0).reshape(3, -1, n, n, n)
         if interp:
             Xi = _along(_along(_along(X, D, 0), V, 1), V, 2)
             Xj = _along(_along(_along(X, V, 0), D, 1), V, 2)
             Xk = _along(_along(_along(X, V, 0), V, 1), D, 2)
         else:
             Xi, Xj, Xk = _along(X, D, 0), _along(X, D, 1), _along(X, D, 2)
-        c = X.shape[0]
-        Xi, Xj, Xk = (a.reshape(c, -1, 3) for a in (Xi, Xj, Xk))
-        det = _det3(Xi, Xj, Xk)
-        sj[lo:lo + c] = _scaled(Xi, Xj, Xk).min(axis=1)
+        c = X.shape[1]
+        Xi, Xj, Xk = (a.reshape(3, c, -1) for a in (Xi, Xj, Xk))
+        det, scaled = _frame_measures(Xi, Xj, Xk)
+        sj[lo:lo + c] = scaled.min(axis=1)
         dmin[lo:lo + c] = det.min(axis=1)
         dmax[lo:lo + c] = det.max(axis=1)
     return sj, dmin, dmax
