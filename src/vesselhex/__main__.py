@@ -1,0 +1,5 @@
+import sys
+
+from vesselhex.cli import main
+
+sys.exit(main())

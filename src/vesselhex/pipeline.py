@@ -1,0 +1,148 @@
+"""The whole job as one function per input kind: skeleton or surface in, mesh + report out.
+
+    from vesselhex.pipeline import mesh_skeleton
+    result = mesh_skeleton(skeleton, order=3, n_el=4)
+    result.mesh, result.blocks, result.report, result.timings
+"""
+from __future__ import annotations
+
+import resource
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from vesselhex.blocks.build import BlockOptions, build_blocks
+from vesselhex.blocks.structure import BlockStructure
+from vesselhex.errors import InputError, OptionError
+from vesselhex.mesh.generate import generate_mesh
+from vesselhex.mesh.hexmesh import HexMesh
+from vesselhex.quality import quality_report
+from vesselhex.skeleton.graph import Skeleton
+
+MAX_ORDER = 9  # gmsh's Lagrange hexahedra stop at order 9
+SURFACE_SUFFIXES = (".stl", ".obj", ".ply", ".vtp", ".vtk")
+DEFAULT_LEVEL = 0.25  # convolution iso-value: kernel support 1.5 radii, little blending between branches
+
+ProgressFn = Callable[[str, float], None]
+
+
+@dataclass
+class Result:
+    """Everything a run produced. timings: {stage: seconds}; report: quality figures (JSON-ready)."""
+
+    skeleton: Skeleton
+    surface: object
+    blocks: BlockStructure
+    mesh: HexMesh
+    report: dict
+    timings: dict = field(default_factory=dict)
+    caps: list = field(default_factory=list)
+    triangles: tuple | None = None  # (V, F) of the input surface, when there was one
+
+    def summary(self) -> dict:
+        sj = self.report["scaled_jacobian"]
+        return {
+            "blocks": int(self.blocks.n_blocks),
+            "elements": int(self.mesh.n_cells),
+            "nodes": int(self.mesh.n_points),
+            "order": int(self.mesh.order),
+            "scaled_jacobian": sj,
+            "jacobian_ratio": self.report["jacobian_ratio"],
+            "groups": {"volume": list(self.mesh.region_names.values()),
+                       "boundary": [self.mesh.tag_names[k] for k in sorted(self.mesh.tag_names)]},
+            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "peak_memory_mb": round(peak_memory_mb(), 1),
+        }
+
+
+def peak_memory_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+class Timer:
+    def __init__(self):
+        self.t: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str):
+        t0 = time.perf_counter()
+        yield
+        self.t[stage] = self.t.get(stage, 0.0) + time.perf_counter() - t0
+
+
+def check_order(order: int, n_el: int) -> None:
+    if int(order) != order or not 1 <= order <= MAX_ORDER:
+        raise OptionError(f"order must be an integer from 1 to {MAX_ORDER} (gmsh's hexahedra stop at 9), got {order}")
+    if int(n_el) != n_el or n_el < 1:
+        raise OptionError(f"n_el (elements per block edge) must be an integer >= 1, got {n_el}")
+
+
+def mesh_skeleton(skeleton: Skeleton, order: int = 2, n_el: int = 2, level: float = DEFAULT_LEVEL,
+                  block_options: BlockOptions | None = None, progress: ProgressFn | None = None) -> Result:
+    """Mesh the convolution surface of a (validated) skeleton tree."""
+    from vesselhex.implicit.convolution import ConvolutionSurface
+
+    check_order(order, n_el)
+    timer = Timer()
+    with timer("surface"):
+        surface = ConvolutionSurface(skeleton, level=level)
+    return _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, timer)
+
+
+def _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, timer, caps=None,
+                   triangles=None) -> Result:
+    with timer("blocks"):
+        blocks = build_blocks(skeleton, surface, block_options)
+    with timer("mesh"):
+        mesh = generate_mesh(blocks, surface, order=order, n_el=n_el, progress=progress)
+    with timer("quality"):
+        report = quality_report(mesh)
+    return Result(skeleton=skeleton, surface=surface, blocks=blocks, mesh=mesh, report=report,
+                  timings=timer.t, caps=caps or [], triangles=triangles)
+
+
+def is_surface_path(path: str | Path) -> bool:
+    return Path(path).suffix.lower() in SURFACE_SUFFIXES and not _is_vmtk_centreline(Path(path))
+
+
+def _is_vmtk_centreline(path: Path) -> bool:
+    if path.suffix.lower() != ".vtp" or not path.exists():
+        return False
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 16)
+    except OSError:
+        return False
+    return b"MaximumInscribedSphereRadius" in head and b"<Lines" in head
+
+
+def mesh_file(path: str | Path, order: int = 2, n_el: int = 2, level: float = DEFAULT_LEVEL,
+              block_options: BlockOptions | None = None, scale: float = 1.0, skeleton_path: str | Path | None = None,
+              progress: ProgressFn | None = None) -> Result:
+    """Mesh a skeleton file (.json, .swc, SynthAorta .bin, VMTK .vtp) or a surface file
+    (.stl, .obj, .ply, .vtp, .vtk), telling them apart by themselves."""
+    from vesselhex.skeleton.readers import read_skeleton
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    check_order(order, n_el)
+    if not (np.isfinite(scale) and scale > 0):
+        raise OptionError(f"--scale must be a positive number, got {scale}")
+    if is_surface_path(path):
+        from vesselhex.surface_pipeline import mesh_surface_file
+
+        return mesh_surface_file(path, order=order, n_el=n_el, block_options=block_options, scale=scale,
+                                 skeleton_path=skeleton_path, progress=progress)
+    timer = Timer()
+    with timer("read"):
+        sk = read_skeleton(path)
+        if scale != 1.0:
+            sk = Skeleton(points=sk.points * scale, radii=sk.radii * scale, edges=sk.edges, names=sk.names)
+    result = mesh_skeleton(sk, order=order, n_el=n_el, level=level, block_options=block_options, progress=progress)
+    result.timings = {**timer.t, **result.timings}
+    return result
