@@ -45,6 +45,8 @@ def plane_section(
     Returns a list of closed polylines, each (k_i, 3) (the closing segment from the last point
     back to the first is implied), longest first. For an outward-oriented surface, loops around
     material run counter-clockwise seen from the side the normal points to.
+    A plane that contains a planar part of the mesh (an end cap) counts it as on the positive
+    side: to section at a cap, move the origin slightly inwards.
     Chains that end on a mesh boundary (open surfaces) raise InputError unless allow_open=True,
     in which case they are returned too (as open polylines).
     """
@@ -55,6 +57,9 @@ def plane_section(
     o = np.asarray(origin, dtype=np.float64).reshape(3)
     n = _unit(normal, "normal")
     s = (V - o) @ n
+    # round-off around a plane through vertices (e.g. a ring of a swept tube): snap to exactly 0,
+    # so such vertices all count as on the positive side
+    s[np.abs(s) <= 1e-12 * max(float(np.abs(V - o).max()), 1e-300)] = 0.0
     pos = s >= 0.0
     pf = pos[F]
     cut = pf.any(axis=1) & ~pf.all(axis=1)
