@@ -7,6 +7,7 @@ value+gradient and for Newton projection of near-surface points, and the process
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import time
 
@@ -63,24 +64,28 @@ def run(name: str, sk: Skeleton, n_eval: int, n_proj: int) -> None:
     t_build = time.perf_counter() - t0
     cs.value_and_gradient(near_surface_points(sk, 1000))  # JIT warm-up
     x = near_surface_points(sk, n_eval)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     v, g = cs.value_and_gradient(x)
-    t_vg = time.perf_counter() - t0
+    t_vg, c_vg = time.perf_counter() - t0, time.process_time() - c0
     cand = cs.candidate_counts(x[:100_000]).mean()
     del v, g
     xp = near_surface_points(sk, n_proj, seed=2)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     pr = cs.project(xp)
-    t_pr = time.perf_counter() - t0
+    t_pr, c_pr = time.perf_counter() - t0, time.process_time() - c0
     print(f"{name}: {sk.edges.shape[0]} segments (+{cs._L.size - cs.n_real} terminal extensions), "
           f"build {t_build:.3f} s, {cand:.1f} candidate segments/point")
-    print(f"  value+gradient: {t_vg / n_eval * 1e6:.3f} s per million points ({n_eval} points)")
-    print(f"  projection:     {t_pr / n_proj * 1e6:.3f} s per million points ({n_proj} points, "
-          f"{pr.converged.mean() * 100:.2f}% converged)")
+    print(f"  value+gradient: {t_vg / n_eval * 1e6:.3f} s wall, {c_vg / n_eval * 1e6:.3f} s CPU "
+          f"per million points ({n_eval} points)")
+    print(f"  projection:     {t_pr / n_proj * 1e6:.3f} s wall, {c_pr / n_proj * 1e6:.3f} s CPU "
+          f"per million points ({n_proj} points, {pr.converged.mean() * 100:.2f}% converged)")
     print(f"  peak memory so far: {peak_mb():.0f} MB")
 
 
 def main() -> None:
+    import numba
+
+    print(f"numba threads: {numba.get_num_threads()}; load average: {os.getloadavg()}")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=1_000_000)
     ap.add_argument("--project", type=int, default=200_000)

@@ -291,7 +291,7 @@ def test_cost_does_not_grow_with_skeleton_size():
         x = sk.points[tube] + np.column_stack([np.cos(ang), np.sin(ang), rng.uniform(0.5, 5.5, npts)])
         cs.value_and_gradient(x[:1000])  # warm up
         best = np.inf
-        for _ in range(3):
+        for _ in range(5):
             t0 = time.perf_counter()
             v, _ = cs.value_and_gradient(x)
             best = min(best, time.perf_counter() - t0)
