@@ -117,21 +117,23 @@ def _entities(mesh: HexMesh, regions, tags):
         q = pts[nodes]
         surfs.append((int(t), np.r_[q.min(0), q.max(0)]))
     for r in regions:
+        if regions.size == 1:
+            vols.append((int(r) + 1, np.r_[pts.min(0), pts.max(0)], [int(t) for t in tags]))
+            continue
         mask = np.zeros(mesh.n_points, dtype=bool)
-        cells = mesh.cells if regions.size == 1 else mesh.cells[region == r]
-        mask[cells.ravel()] = True
+        mask[mesh.cells[region == r].ravel()] = True
         q = pts[mask]
         bound = [int(t) for t in tags if mask[mesh.bfaces[mesh.bface_tag == t][:, 0]].any()]
         vols.append((int(r) + 1, np.r_[q.min(0), q.max(0)], bound))
     return vols, surfs
 
 
-def _conn_chunks(mesh: HexMesh, b: _Block):
+def _conn_chunks(mesh: HexMesh, b: _Block, chunk: int = CHUNK):
     """Yield (tags (c,), gmsh-ordered 1-based connectivity (c, nn)) in chunks."""
     src = mesh.cells if b.dim == 3 else mesh.bfaces
     perm = tensor_to_gmsh_hex(mesh.order) if b.dim == 3 else tensor_to_gmsh_quad(mesh.order)
-    for lo in range(0, b.count, CHUNK):
-        hi = min(lo + CHUNK, b.count)
+    for lo in range(0, b.count, chunk):
+        hi = min(lo + chunk, b.count)
         rows = np.arange(lo, hi) if isinstance(b.rows, slice) else b.rows[lo:hi]
         conn = src[lo:hi] if isinstance(b.rows, slice) else src[rows]
         conn = conn[:, perm].astype(np.int64) + 1
@@ -186,8 +188,8 @@ def _write41(fh, mesh: HexMesh, binary: bool) -> None:
         w(b"1 %d 1 %d\n3 %d 0 %d\n" % (n, n, vol0, n))
         for lo in range(0, n, CHUNK * 8):
             w(format_ints(np.arange(lo + 1, min(lo + CHUNK * 8, n) + 1)))
-        for lo in range(0, n, CHUNK):
-            w(format_floats(mesh.points[lo:lo + CHUNK]))
+        for lo in range(0, n, CHUNK // 4):
+            w(format_floats(mesh.points[lo:lo + CHUNK // 4]))
     w(b"$EndNodes\n$Elements\n")
     if binary:
         w(u8(len(blocks), ne, 1, ne))
@@ -198,7 +200,9 @@ def _write41(fh, mesh: HexMesh, binary: bool) -> None:
             w(i4(b.dim, b.entity, b.gmsh_type) + u8(b.count))
         else:
             w(b"%d %d %d %d\n" % (b.dim, b.entity, b.gmsh_type, b.count))
-        for etags, conn in _conn_chunks(mesh, b):
+        # ASCII formatting keeps several int64 temporaries: ~1M values per chunk
+        chunk = CHUNK if binary else max(1, (1 << 20) // (mesh.cells.shape[1] + 1))
+        for etags, conn in _conn_chunks(mesh, b, chunk):
             rows = np.concatenate([etags[:, None], conn], axis=1)
             if binary:
                 rows.astype("<u8", copy=False).tofile(fh)
@@ -243,7 +247,8 @@ def _write22(fh, mesh: HexMesh, binary: bool) -> None:
     for b in blocks:
         if binary:
             w(np.array([b.gmsh_type, b.count, 2], dtype="<i4").tobytes())
-        for etags, conn in _conn_chunks(mesh, b):
+        chunk = CHUNK if binary else max(1, (1 << 20) // (mesh.cells.shape[1] + 5))
+        for etags, conn in _conn_chunks(mesh, b, chunk):
             c = etags.size
             if binary:
                 ph = np.full((c, 1), b.entity, dtype=np.int64)
