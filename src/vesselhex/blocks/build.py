@@ -110,6 +110,17 @@ def branch_paths(sk: Skeleton) -> list[np.ndarray]:
     return paths
 
 
+def _branch_radii(R: np.ndarray, path: np.ndarray, deg: np.ndarray) -> np.ndarray:
+    """Radii along a branch; at a bifurcation end the branch keeps its own radius (the smaller of
+    the junction's and its neighbour's), as the convolution surface does (junction_radius="branch")."""
+    r = R[path].astype(float).copy()
+    if deg[path[0]] >= 3:
+        r[0] = min(r[0], r[1])
+    if deg[path[-1]] >= 3:
+        r[-1] = min(r[-1], r[-2])
+    return r
+
+
 # ----------------------------------------------------------------------------- rays
 def _rays(surface, origins, dirs, tmax):
     t, hit = ray_to_surface(surface, origins, dirs, tmax)
@@ -154,7 +165,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     if np.any(deg > 3):
         raise OptionError("only bifurcations (degree <= 3) are supported")
     paths = branch_paths(sk)
-    lines = [Polyline(P[p], R[p]) for p in paths]
+    lines = [Polyline(P[p], _branch_radii(R, p, deg)) for p in paths]
     junctions = np.flatnonzero(deg == 3)
     jindex = {int(j): k for k, j in enumerate(junctions)}
 

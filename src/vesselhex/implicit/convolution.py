@@ -329,6 +329,17 @@ class _CellGrid:
 # --------------------------------------------------------------------------- the surface
 
 
+def junction_end_radii(E: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Radii (m,), (m,) at the two ends of each segment, where an end at a bifurcation point
+    (degree >= 3) takes the smaller of the segment's two end radii."""
+    deg = np.bincount(E.ravel(), minlength=R.shape[0])
+    R0, R1 = R[E[:, 0]].copy(), R[E[:, 1]].copy()
+    j0, j1 = deg[E[:, 0]] >= 3, deg[E[:, 1]] >= 3
+    R0[j0] = np.minimum(R0[j0], R1[j0])
+    R1[j1] = np.minimum(R1[j1], R[E[j1, 0]])
+    return R0, R1
+
+
 class ConvolutionSurface:
     """Convolution surface of a skeleton (ImplicitSurface protocol: value < 0 inside).
 
@@ -337,9 +348,13 @@ class ConvolutionSurface:
     extend_terminals: continue each terminal segment virtually past its terminal point (straight,
         the terminal's radius, length 2 lam) so that the surface keeps the vessel's radius up to and
         past the terminal plane (the mesh is cut there later).
+    junction_radius: "branch" (default): a segment that meets a bifurcation point starts there with
+        the smaller of the two radii of its ends, so a daughter branch keeps its own radius up to the
+        junction instead of flaring into a cone of the parent's radius; "point": use the point's radius.
     """
 
-    def __init__(self, skeleton: Skeleton, level: float = 1.0, extend_terminals: bool = True):
+    def __init__(self, skeleton: Skeleton, level: float = 1.0, extend_terminals: bool = True,
+                 junction_radius: str = "branch"):
         level = float(level)
         if not 0.0 < level < 2.0:
             raise OptionError(f"convolution level must be in (0, 2), got {level}")
@@ -354,6 +369,10 @@ class ConvolutionSurface:
 
         a, b = P[E[:, 0]], P[E[:, 1]]
         R0, R1 = R[E[:, 0]], R[E[:, 1]]
+        if junction_radius == "branch":
+            R0, R1 = junction_end_radii(E, R)
+        elif junction_radius != "point":
+            raise OptionError(f"junction_radius must be 'branch' or 'point', got {junction_radius!r}")
         if self.extend_terminals:
             deg = np.bincount(E.ravel(), minlength=P.shape[0])
             ends = []
