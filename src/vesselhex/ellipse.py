@@ -163,7 +163,11 @@ def _barrier_newton(Y: np.ndarray, gap: float, mu: float = 8.0, max_newton: int 
             grad[:pm] -= t * np.einsum("kl,akl->a", Mi, E)
             H = 2.0 * (Jflat.T * np.repeat(1.0 / g, d)) @ Jflat + 4.0 * (Jr.T / g**2) @ Jr
             H[:pm, :pm] += t * np.einsum("kl,alm,mn,bnk->ab", Mi, E, Mi, E)
-            dx = -np.linalg.solve(H, grad)
+            try:
+                dx = -np.linalg.solve(H, grad)
+            except np.linalg.LinAlgError:  # ill-conditioned at the very end: keep the feasible iterate
+                steps = max_newton + 1
+                break
             dec = -grad @ dx
             steps += 1
             if dec < 1e-9 or steps > max_newton:
@@ -191,7 +195,7 @@ def mvee(points: np.ndarray, tol: float = 1e-7, method: str = "auto", max_iter: 
     and every support point >= (d+1)(1-tol) (Todd-Yildirim); the Newton solver stops when its
     duality-gap bound on log(volume) is below tol.
     method: "auto" (Khachiyan, then Newton if Khachiyan has not converged within max_iter,
-    default 500 iterations), "khachiyan" (default max_iter 100000) or "newton".
+    default 50 iterations), "khachiyan" (default max_iter 100000) or "newton".
     Every input point is inside the returned ellipse:
     after convergence A is scaled down if any point has (x - c)^T A (x - c) > 1.
     Raises InputError for fewer than d + 1 points, non-finite values, or points in a lower
@@ -224,7 +228,7 @@ def mvee(points: np.ndarray, tol: float = 1e-7, method: str = "auto", max_iter: 
     if method not in ("auto", "khachiyan", "newton"):
         raise OptionError(f"mvee: unknown method {method!r} (use 'auto', 'khachiyan' or 'newton')")
     if max_iter is None:
-        max_iter = 100_000 if method == "khachiyan" else 500
+        max_iter = 100_000 if method == "khachiyan" else 50
     converged = False
     if method != "newton":
         P = H.T
