@@ -21,6 +21,7 @@ given (dimensionless, for the cotangent L).
 """
 from __future__ import annotations
 
+import igl
 import numpy as np
 import robust_laplacian
 import scipy.sparse as sp
@@ -30,6 +31,8 @@ from vesselhex.errors import InputError
 
 # mean face area of the internally rescaled model at which the paper's W_L^0 formula is applied
 _REF_AREA = 1e4
+# largest off-diagonal cotangent weight (0.5 (cot a + cot b)) accepted from the plain cot matrix
+_MAX_COT = 50.0
 
 
 def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -45,14 +48,22 @@ def one_ring_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.bincount(F.ravel(), weights=np.repeat(a, 3), minlength=V.shape[0])
 
 
-def _laplacian(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
-    """Cotangent (intrinsic Delaunay) Laplacian, positive semi-definite, no mass matrix."""
+def _laplacian(V: np.ndarray, F: np.ndarray) -> tuple[sp.csr_matrix, bool]:
+    """Cotangent Laplacian (positive semi-definite, no mass matrix) and whether the robust one was used.
+
+    The plain cotangent matrix (igl, ~10x faster) is used while every weight is moderate; once the
+    contracting mesh has needle triangles (|cot| > _MAX_COT, angles below ~0.6 degrees) the
+    intrinsic-Delaunay Laplacian of ``robust_laplacian`` (finite on degenerate triangles) takes over.
+    """
+    C = sp.csr_matrix(-igl.cotmatrix(V, F))
+    off = C.data[C.indices != np.repeat(np.arange(C.shape[0]), np.diff(C.indptr))]
+    if np.all(np.isfinite(C.data)) and (off.size == 0 or np.abs(off).max() < _MAX_COT):
+        return C, False
     L, _M = robust_laplacian.mesh_laplacian(np.ascontiguousarray(V), np.ascontiguousarray(F))
     L = sp.csr_matrix(L)
     if not np.all(np.isfinite(L.data)):
-        # robust_laplacian mollifies degenerate triangles; a NaN here means V itself is broken
         L.data[~np.isfinite(L.data)] = 0.0
-    return L
+    return L, True
 
 
 def contract(
@@ -110,14 +121,19 @@ def contract(
     history = [area0]
     best = X.copy()
     stop = "max_iter"
+    n_robust = 0
     it = 0
     for it in range(1, max_iter + 1):
-        L = _laplacian(X, F)
+        L, robust = _laplacian(X, F)
+        n_robust += robust
         A = (w_l * w_l) * (L.T @ L) + sp.diags(w_h * w_h)
         rhs = (w_h * w_h)[:, None] * X
         try:
-            solve = spla.factorized(A.tocsc())
-            Xn = np.column_stack([solve(rhs[:, k]) for k in range(3)])
+            # SPD system: symmetric-mode SuperLU with a minimum-degree ordering of A + A^T is
+            # 2-3x faster than the default COLAMD used by factorized()
+            lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                           options={"SymmetricMode": True})
+            Xn = lu.solve(rhs)
         except RuntimeError:  # singular factor: stop with what we have
             stop = "solver_failed"
             break
@@ -153,5 +169,6 @@ def contract(
         "w_l": w_l,
         "converged": final_area < area_ratio * area0,
         "stop_reason": stop,
+        "robust_laplacian_iterations": n_robust,
     }
     return Vc, info

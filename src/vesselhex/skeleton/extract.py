@@ -1,0 +1,491 @@
+"""Curve skeleton of a closed vessel surface: contraction, connectivity, refinement, vessel clean-up.
+
+Pipeline of `extract_skeleton`:
+1. geometry contraction (`contraction.contract`, Au et al. 2008);
+2. connectivity (our replacement for the paper's edge-collapse surgery, same role): the contracted
+   vertices are covered greedily by balls of radius ``cluster_factor`` x local thickness (the
+   distance a vertex travelled during contraction, about the vessel radius), visiting vertices in
+   geodesic order from an extremity so the balls are laid one after another along each branch;
+   each ball is split into its connected pieces on the surface (two vessels that touch after
+   contraction never merge); two clusters are adjacent when a surface edge joins them, and the
+   minimum spanning tree of that adjacency (weights: distance between contracted centroids)
+   removes the small cycles that three regions meeting at a point create. Vessel trees have no
+   loops, so the tree is the right topology (the paper's surgery preserves genus, which vessels
+   do not need);
+3. embedding refinement: each node moves to the area-weighted centroid of the ORIGINAL vertices
+   it represents (for a band around a tube, a point on its axis);
+4. vessel post-processing: spurs shorter than ``spur_factor`` x the junction radius pruned;
+   with caps, terminals matched to caps (the cap centre becomes the terminal point), without
+   caps the free ends are the terminals; junctions of degree > 3 split into degree-3 ones and
+   junctions closer than their radii reported (kept apart) via `warnings`; each branch smoothed and
+   resampled at ``spacing`` x local radius; radius = distance to the vessel wall (cap triangles
+   excluded, cap radius at cap terminals).
+"""
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+
+import igl
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
+from scipy.spatial import cKDTree
+
+from vesselhex.errors import InputError, MeshingError, OptionError
+from vesselhex.skeleton.contraction import contract, one_ring_areas
+from vesselhex.skeleton.graph import Skeleton
+
+
+class SkeletonWarning(UserWarning):
+    """A questionable but usable skeleton feature (close junctions, split n-furcation, ...)."""
+
+
+# ----------------------------------------------------------------------------- surface helpers
+def merge_duplicate_vertices(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge bit-identical vertices (STL stores corners per triangle), drop collapsed faces.
+
+    V (n, 3), F (m, 3) -> (V' (n', 3) float64, F' (m', 3) int64), unreferenced vertices removed.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    uniq, inv = np.unique(V, axis=0, return_inverse=True)
+    F = inv.reshape(-1)[F]
+    keep = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])
+    F = F[keep]
+    used = np.zeros(len(uniq), dtype=bool)
+    used[F.ravel()] = True
+    remap = np.cumsum(used) - 1
+    return uniq[used], remap[F]
+
+
+def _check_closed(F: np.ndarray) -> None:
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    if np.any(counts != 2):
+        n_open = int(np.sum(counts == 1))
+        raise InputError(
+            f"surface is not closed and manifold ({n_open} boundary edges, "
+            f"{int(np.sum(counts > 2))} non-manifold): cap it first (vesselhex.surface.prepare_surface)"
+        )
+
+
+def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
+    return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
+
+
+def _edge_graph(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
+    """Unique undirected edges (k, 2) and the symmetric edge-length matrix (n, n)."""
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    e = np.unique(e, axis=0)
+    w = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1) + 1e-300
+    n = V.shape[0]
+    G = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
+    return e, G.tocsr()
+
+
+def wall_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, cap_faces: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Distance from points P (k, 3) to the vessel wall, and the signed distance to the whole surface.
+
+    The wall is the surface minus its cap triangles (so points near an inlet get the vessel radius,
+    not their distance to the cap plane). Returns (wall distance (k,), signed distance (k,), < 0 inside).
+    """
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    s, _, _, _ = igl.signed_distance(P, V, F)
+    if cap_faces is None or len(cap_faces) == 0:
+        return np.abs(s), s
+    wall = np.ones(F.shape[0], dtype=bool)
+    wall[np.asarray(cap_faces, dtype=np.int64)] = False
+    d2, _, _ = igl.point_mesh_squared_distance(P, V, np.ascontiguousarray(F[wall]))
+    return np.sqrt(d2), s
+
+
+# ----------------------------------------------------------------------------- connectivity
+def _cluster(Vc: np.ndarray, thick: np.ndarray, G: sp.csr_matrix, factor: float) -> np.ndarray:
+    """(n,) cluster label of each vertex: greedy ball cover of the contracted points."""
+    n = Vc.shape[0]
+    # visiting order: geodesic distance from the vertex farthest (geodesically) from vertex 0
+    d0 = dijkstra(G, indices=0)
+    seed = int(np.argmax(np.where(np.isfinite(d0), d0, -1)))
+    order = np.argsort(dijkstra(G, indices=seed), kind="stable")
+    tree = cKDTree(Vc)
+    labels = np.full(n, -1, dtype=np.int64)
+    rho = factor * thick
+    k = 0
+    for i in order:  # one iteration per cluster (label already set for covered vertices)
+        if labels[i] >= 0:
+            continue
+        nb = np.asarray(tree.query_ball_point(Vc[i], rho[i]), dtype=np.int64)
+        nb = nb[labels[nb] < 0]
+        labels[nb] = k
+        labels[i] = k
+        k += 1
+    # split clusters into surface-connected pieces
+    e_i, e_j = G.nonzero()
+    same = labels[e_i] == labels[e_j]
+    H = sp.coo_matrix((np.ones(int(same.sum())), (e_i[same], e_j[same])), shape=(n, n))
+    _, comp = connected_components(H, directed=False)
+    return comp
+
+
+def _cluster_tree(labels: np.ndarray, edges: np.ndarray, Vc: np.ndarray, V: np.ndarray,
+                  vert_area: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Node positions (refined), contracted centroids and tree edges (m, 2) of the clusters."""
+    k = int(labels.max()) + 1
+    w = np.bincount(labels, weights=vert_area, minlength=k)
+    pos = np.column_stack([np.bincount(labels, weights=vert_area * V[:, d], minlength=k) for d in range(3)])
+    pos /= w[:, None]
+    cnt = np.bincount(labels, minlength=k).astype(float)
+    cpos = np.column_stack([np.bincount(labels, weights=Vc[:, d], minlength=k) for d in range(3)])
+    cpos /= cnt[:, None]
+    a, b = labels[edges[:, 0]], labels[edges[:, 1]]
+    m = a != b
+    pairs = np.unique(np.sort(np.column_stack([a[m], b[m]]), axis=1), axis=0)
+    if k == 1:
+        return pos, cpos, np.zeros((0, 2), dtype=np.int64)
+    dist = np.linalg.norm(cpos[pairs[:, 0]] - cpos[pairs[:, 1]], axis=1)
+    # 1 + distance keeps every weight > 0 (csgraph drops zeros); ties broken by distance
+    scale = dist.max() + 1e-300
+    W = sp.coo_matrix((1.0 + dist / scale, (pairs[:, 0], pairs[:, 1])), shape=(k, k)).tocsr()
+    T = minimum_spanning_tree(W).tocoo()
+    tree_edges = np.column_stack([T.row, T.col]).astype(np.int64)
+    return pos, cpos, tree_edges
+
+
+# ----------------------------------------------------------------------------- graph surgery
+def _adjacency(n: int, edges: np.ndarray) -> list[set]:
+    adj: list[set] = [set() for _ in range(n)]
+    for a, b in edges:
+        adj[a].add(int(b))
+        adj[b].add(int(a))
+    return adj
+
+
+def _walk(adj: list[set], start: int, first: int) -> list[int]:
+    """Nodes from start through first along degree-2 nodes to the next non-degree-2 node."""
+    path = [start, first]
+    while len(adj[path[-1]]) == 2:
+        a, b = adj[path[-1]]
+        nxt = a if a != path[-2] else b
+        if nxt == start:  # a cycle (should not occur in a tree)
+            break
+        path.append(nxt)
+    return path
+
+
+def _path_length(pos: np.ndarray, path: list[int]) -> float:
+    p = pos[path]
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def _remove_nodes(adj: list[set], alive: np.ndarray, nodes) -> None:
+    for v in nodes:
+        for u in adj[v]:
+            adj[u].discard(v)
+        adj[v] = set()
+        alive[v] = False
+
+
+def _prune_spurs(adj, alive, pos, rad, factor, protected) -> int:
+    """Remove terminal branches shorter than factor x the radius at their junction. Returns count."""
+    removed = 0
+    changed = True
+    while changed:
+        changed = False
+        for t in np.flatnonzero(alive):
+            if len(adj[t]) != 1 or t in protected:
+                continue
+            path = _walk(adj, int(t), next(iter(adj[t])))
+            j = path[-1]
+            if len(adj[j]) < 3:
+                continue
+            if _path_length(pos, path) < factor * rad[j]:
+                _remove_nodes(adj, alive, path[:-1])
+                removed += 1
+                changed = True
+    return removed
+
+
+def _split_high_degree(adj, pos, rad, alive_list) -> tuple[np.ndarray, np.ndarray]:
+    """Split nodes of degree > 3 into chains of degree-3 junctions (warns). Returns new pos, rad."""
+    pos = list(pos)
+    rad = list(rad)
+    for j in range(len(adj)):
+        while len(adj[j]) > 3:
+            nb = sorted(adj[j])
+            d = np.array([pos[u] - pos[j] for u in nb])
+            d /= np.linalg.norm(d, axis=1)[:, None] + 1e-300
+            cos = d @ d.T
+            np.fill_diagonal(cos, -np.inf)
+            a, b = np.unravel_index(np.argmax(cos), cos.shape)
+            ua, ub = nb[a], nb[b]
+            new = len(pos)
+            direction = d[a] + d[b]
+            direction /= np.linalg.norm(direction) + 1e-300
+            pos.append(pos[j] + 0.5 * rad[j] * direction)
+            rad.append(rad[j])
+            adj.append(set())
+            alive_list.append(True)
+            for u in (ua, ub):
+                adj[j].discard(u)
+                adj[u].discard(j)
+                adj[u].add(new)
+                adj[new].add(u)
+            adj[j].add(new)
+            adj[new].add(j)
+            warnings.warn(
+                f"skeleton: a junction of degree {len(adj[j]) + 1} was split into degree-3 junctions "
+                f"{0.5 * rad[j]:.3g} apart", SkeletonWarning, stacklevel=3)
+    return np.asarray(pos), np.asarray(rad)
+
+
+def _branches(adj: list[set], alive: np.ndarray) -> list[list[int]]:
+    """Maximal chains between nodes of degree != 2 (each listed once)."""
+    ends = [v for v in np.flatnonzero(alive) if len(adj[v]) != 2]
+    seen_edges: set = set()
+    out = []
+    for s in ends:
+        for f in adj[s]:
+            if (s, f) in seen_edges:
+                continue
+            path = _walk(adj, int(s), int(f))
+            seen_edges.add((path[-1], path[-2]))
+            seen_edges.add((s, f))
+            out.append(path)
+    return out
+
+
+# ----------------------------------------------------------------------------- resampling
+def _resample(P: np.ndarray, R: np.ndarray, spacing: float, smooth_iter: int) -> np.ndarray:
+    """Smooth the interior of polyline P (k, 3) and resample it at spacing x radius.
+
+    Returns the (q, 3) interior points (end points excluded: they are shared nodes).
+    """
+    P = P.copy()
+    for _ in range(smooth_iter):
+        if len(P) < 3:
+            break
+        P[1:-1] = 0.25 * P[:-2] + 0.5 * P[1:-1] + 0.25 * P[2:]
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    # radii collapse near a closed end (distance to the end wall): do not crowd points there
+    R = np.maximum(R, 0.5 * np.median(R))
+    Rm = np.maximum(0.5 * (R[1:] + R[:-1]), 1e-300)
+    tau = np.r_[0.0, np.cumsum(seg / (spacing * Rm))]
+    n_seg = max(1, int(round(tau[-1])))
+    t = np.linspace(0.0, tau[-1], n_seg + 1)[1:-1]
+    if t.size == 0:
+        return np.zeros((0, 3))
+    return np.column_stack([np.interp(t, tau, P[:, d]) for d in range(3)])
+
+
+# ----------------------------------------------------------------------------- public entry
+def extract_skeleton(
+    V: np.ndarray,
+    F: np.ndarray,
+    caps: Sequence | None = None,
+    spacing: float = 1.0,
+    *,
+    cluster_factor: float = 1.0,
+    spur_factor: float = 1.0,
+    smooth_iter: int = 3,
+    contraction: dict | None = None,
+    return_info: bool = False,
+) -> Skeleton | tuple[Skeleton, dict]:
+    """Curve skeleton with radii of a closed, outward-oriented vessel surface.
+
+    V: (n, 3) vertices (any length unit); F: (m, 3) triangles (duplicate STL corners are merged).
+    caps: optional list of objects with ``centre`` (3,), ``normal`` (3,) out of the vessel,
+      ``radius`` and optionally ``faces`` (cap triangle ids into F, excluded from the wall), e.g.
+      `vesselhex.surface.Cap`. Each cap centre becomes a terminal point; terminals not matched to a
+      cap are pruned. Without caps the free ends of the skeleton are the terminals.
+    spacing: distance between consecutive skeleton points in units of the local radius (> 0).
+    cluster_factor: cluster ball radius / local thickness during connectivity building.
+    spur_factor: terminal branches shorter than this x junction radius are removed.
+    smooth_iter: smoothing passes on each branch before resampling.
+    contraction: keyword arguments for `contract`.
+
+    Returns a `Skeleton` (points (k, 3), radii (k,) = distance to the wall, edges (e, 2) forming a
+    tree, junctions of degree 3, names {terminal index: "cap_<i>"} when caps are given);
+    with return_info=True also a dict of diagnostics (contraction info, cluster count, prunings).
+    """
+    if not spacing > 0:
+        raise OptionError(f"spacing must be > 0, got {spacing}")
+    if not cluster_factor > 0 or not spur_factor >= 0:
+        raise OptionError("cluster_factor must be > 0 and spur_factor >= 0")
+    V_in = np.asarray(V, dtype=np.float64)
+    F_in = np.asarray(F, dtype=np.int64)
+    if V_in.ndim != 2 or V_in.shape[1] != 3 or F_in.ndim != 2 or F_in.shape[1] != 3 or len(F_in) < 4:
+        raise InputError(f"surface: expected V (n, 3) and F (m >= 4, 3), got {V_in.shape}, {F_in.shape}")
+    V0, F0 = merge_duplicate_vertices(V_in, F_in)
+    cap_faces = None
+    if caps:
+        if len(F0) != len(F_in):
+            # cap face ids refer to the input triangles
+            raise InputError("surface has collapsed triangles: clean it before passing caps")
+        faces = [np.asarray(getattr(c, "faces", []), dtype=np.int64) for c in caps]
+        cap_faces = np.concatenate(faces) if faces else np.zeros(0, np.int64)
+    _check_closed(F0)
+    if _signed_volume(V0, F0) < 0:  # inward-oriented (e.g. some VMTK STLs): flip, ids unchanged
+        F0 = F0[:, ::-1].copy()
+    edges, G = _edge_graph(V0, F0)
+    n_comp, _ = connected_components(G, directed=False)
+    if n_comp != 1:
+        raise InputError(f"surface has {n_comp} connected components; expected one vessel surface")
+
+    # 1. contraction
+    Vc, cinfo = contract(V0, F0, **(contraction or {}))
+    thick = np.linalg.norm(V0 - Vc, axis=1)
+    thick = np.maximum(thick, 1e-3 * np.median(thick))
+
+    # 2. connectivity + 3. embedding refinement
+    labels = _cluster(Vc, thick, G, cluster_factor)
+    vert_area = one_ring_areas(V0, F0) / 3.0
+    pos, cpos, tedges = _cluster_tree(labels, edges, Vc, V0, vert_area)
+    k = len(pos)
+    rad, _ = wall_distance(pos, V0, F0, cap_faces)
+    adj = _adjacency(k, tedges)
+    # an end cluster (the dome of a closed end) has its surface centroid near the surface; its
+    # contracted centroid sits on the medial axis: keep whichever is deeper
+    ends = np.flatnonzero(np.bincount(tedges.ravel(), minlength=k) == 1)
+    if ends.size:
+        rc, sc = wall_distance(cpos[ends], V0, F0, cap_faces)
+        deeper = (rc > rad[ends]) & (sc < 0)
+        pos[ends[deeper]] = cpos[ends[deeper]]
+        rad[ends[deeper]] = rc[deeper]
+    alive = np.ones(k, dtype=bool)
+
+    # 4a. end nodes lying (almost) on the surface: a single vertex or a flat end disk
+    changed = True
+    while changed:
+        changed = False
+        for t in np.flatnonzero(alive):
+            if len(adj[t]) == 1:
+                u = next(iter(adj[t]))
+                if len(adj[u]) == 2 and rad[t] < 0.3 * rad[u]:
+                    _remove_nodes(adj, alive, [t])
+                    changed = True
+    # spurs
+    n_spurs = _prune_spurs(adj, alive, pos, rad, spur_factor, protected=set())
+
+    # 4b. terminals at caps
+    names: dict = {}
+    cap_nodes: list[int] = []
+    if caps:
+        pos, rad, cap_nodes = _attach_caps(adj, alive, pos, rad, caps)
+        # unmatched terminals may leave new spurs of degree-2 junctions: prune again
+        n_spurs += _prune_spurs(adj, alive, pos, rad, spur_factor, protected=set(cap_nodes))
+
+    # 4c. junction degree 3
+    alive_list = list(alive)
+    pos, rad = _split_high_degree(adj, pos, rad, alive_list)
+    alive = np.asarray(alive_list, dtype=bool)
+    for path in _branches(adj, alive):
+        a, b = path[0], path[-1]
+        if len(adj[a]) >= 3 and len(adj[b]) >= 3:
+            L = _path_length(pos, path)
+            if L < max(rad[a], rad[b]):
+                warnings.warn(
+                    f"skeleton: two junctions only {L:.3g} apart (radii {rad[a]:.3g}, {rad[b]:.3g}); "
+                    "kept apart", SkeletonWarning, stacklevel=2)
+
+    # 4d. resample branches; kept nodes = branch ends (junctions, terminals)
+    branches = _branches(adj, alive)
+    if not branches:
+        raise MeshingError("skeleton extraction produced a single point (surface too small or too coarse?)")
+    end_nodes = sorted({p[0] for p in branches} | {p[-1] for p in branches})
+    new_id = {v: i for i, v in enumerate(end_nodes)}
+    pts = [pos[end_nodes]]
+    n_pts = len(end_nodes)
+    out_edges = []
+    for path in branches:
+        inner = _resample(pos[path], rad[path], spacing, smooth_iter)
+        ids = [new_id[path[0]]] + list(range(n_pts, n_pts + len(inner))) + [new_id[path[-1]]]
+        n_pts += len(inner)
+        pts.append(inner)
+        out_edges.append(np.column_stack([ids[:-1], ids[1:]]))
+    points = np.concatenate(pts)
+    out_edges = np.concatenate(out_edges).astype(np.int64)
+
+    # 4e. radii = distance to the wall; cap terminals get the cap radius
+    radii, sd = wall_distance(points, V0, F0, cap_faces)
+    for ci, node in enumerate(cap_nodes):
+        if node in new_id:
+            radii[new_id[node]] = float(caps[ci].radius)
+            names[new_id[node]] = f"cap_{ci}"
+    cap_ids = np.array([new_id[v] for v in cap_nodes if v in new_id], dtype=np.int64)
+    inner_mask = np.ones(len(points), dtype=bool)
+    inner_mask[cap_ids] = False
+    n_out = int(np.sum(sd[inner_mask] >= 0))
+    if n_out:
+        warnings.warn(f"skeleton: {n_out} points lie outside the surface", SkeletonWarning, stacklevel=2)
+    bad = ~(radii > 0)
+    if np.any(bad):
+        radii[bad] = np.min(radii[~bad]) if np.any(~bad) else 1.0
+
+    skel = Skeleton(points=points, radii=radii, edges=out_edges, names=names)
+    if return_info:
+        info = {"contraction": cinfo, "n_clusters": k, "n_spurs_pruned": n_spurs,
+                "contracted": Vc, "labels": labels}
+        return skel, info
+    return skel
+
+
+def _attach_caps(adj, alive, pos, rad, caps) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Match terminals to caps, prune unmatched terminal branches, end each branch at its cap centre.
+
+    Returns extended (pos, rad) and the node id of each cap's terminal (cap order).
+    """
+    centres = np.array([np.asarray(c.centre, dtype=float) for c in caps])
+    normals = np.array([np.asarray(c.normal, dtype=float) for c in caps])
+    normals /= np.linalg.norm(normals, axis=1)[:, None] + 1e-300
+    cr = np.array([float(c.radius) for c in caps])
+    terms = [int(v) for v in np.flatnonzero(alive) if len(adj[v]) == 1]
+    pos = list(pos)
+    rad = list(rad)
+    cost = np.linalg.norm(np.asarray(pos)[terms][None, :, :] - centres[:, None, :], axis=2) / cr[:, None]
+    rows, cols = linear_sum_assignment(cost)
+    matched = {int(r): terms[c] for r, c in zip(rows, cols)}
+    # unmatched terminals: remove their branch back to the junction
+    for t in set(terms) - set(matched.values()):
+        if not alive[t] or len(adj[t]) != 1:
+            continue
+        path = _walk(adj, t, next(iter(adj[t])))
+        if len(adj[path[-1]]) >= 3:
+            L = _path_length(np.asarray(pos), path)
+            if L > rad[path[-1]]:
+                warnings.warn(f"skeleton: removed a branch of length {L:.3g} that ends at no cap",
+                              SkeletonWarning, stacklevel=3)
+            _remove_nodes(adj, alive, path[:-1])
+    alive_list = list(alive)
+    cap_nodes = []
+    P = np.asarray(pos)
+    for ci in range(len(caps)):
+        c, nrm = centres[ci], normals[ci]
+        if ci in matched:
+            t = matched[ci]
+            # drop end nodes within half a cap radius of the cap plane (end clusters bend there)
+            while len(adj[t]) == 1:
+                nb = next(iter(adj[t]))
+                if np.dot(c - P[t], nrm) < 0.5 * cr[ci] and len(adj[nb]) <= 2:
+                    _remove_nodes(adj, alive_list, [t])
+                    t = nb
+                else:
+                    break
+            anchor = t
+        else:
+            live = np.flatnonzero(np.asarray(alive_list))
+            anchor = int(live[np.argmin(np.linalg.norm(P[live] - c, axis=1))])
+            warnings.warn(f"skeleton: cap {ci} has no skeleton end; attached to the nearest node",
+                          SkeletonWarning, stacklevel=3)
+        new = len(pos)
+        pos.append(c.copy())
+        rad.append(cr[ci])
+        adj.append({anchor})
+        adj[anchor].add(new)
+        alive_list.append(True)
+        cap_nodes.append(new)
+    alive.resize(len(alive_list), refcheck=False)
+    alive[:] = alive_list
+    return np.asarray(pos), np.asarray(rad), cap_nodes
