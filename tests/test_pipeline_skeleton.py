@@ -1,0 +1,331 @@
+"""End to end: skeleton -> convolution surface -> blocks -> mesh -> files, checked by outside oracles.
+
+gmsh (Bezier bounds of det J, its own Lagrange Jacobians and Gauss rules), VTK (Verdict scaled
+Jacobian, Lagrange hexahedron shape functions) and analytic values (cylinder volume, the
+convolution field on the wall).
+"""
+from __future__ import annotations
+
+import functools
+import warnings
+
+import numpy as np
+import pytest
+
+from conftest import data_path
+from vesselhex import quality as Q
+from vesselhex.blocks import checks
+from vesselhex.blocks.build import build_blocks
+from vesselhex.blocks.structure import FACE_INTERIOR, FACE_WALL
+from vesselhex.implicit.convolution import ConvolutionSurface
+from vesselhex.io.msh import write_msh
+from vesselhex.io.ordering import GMSH_HEX_TYPES, tensor_to_vtk_hex
+from vesselhex.io.vtu import write_vtu
+from vesselhex.mesh.generate import generate_mesh
+from vesselhex.pipeline import DEFAULT_LEVEL, mesh_skeleton
+from vesselhex.skeleton import synthetic as S
+from vesselhex.skeleton.readers import read_skeleton
+
+gmsh = pytest.importorskip("gmsh")
+
+SYNTH_CASES = range(1, 11)
+ORDERS = (1, 2, 3)
+N_ELS = (1, 2, 4)
+
+
+# ---------------------------------------------------------------- helpers
+@pytest.fixture(scope="module")
+def gmsh_api():
+    started = not gmsh.isInitialized()
+    if started:
+        gmsh.initialize(["-nopopup"])
+    gmsh.option.setNumber("General.Terminal", 0)
+    yield gmsh
+    if started:
+        gmsh.finalize()
+
+
+def synth_skeleton(case: int):
+    return read_skeleton(data_path("synthaorta", "skeletons", f"SkeletonNodes_{case}.bin"))
+
+
+@functools.lru_cache(maxsize=4)
+def surface_and_blocks(key: str):
+    """(skeleton, surface, blocks) for a named skeleton; cached: blocks do not depend on p or n_el."""
+    sk = synth_skeleton(int(key[6:])) if key.startswith("synth_") else SKELETONS[key]()
+    surface = ConvolutionSurface(sk, level=DEFAULT_LEVEL)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        blocks = build_blocks(sk, surface)
+    return sk, surface, blocks
+
+
+def gmsh_open_volume(api, path):
+    """Open a .msh in gmsh; return (hex type, element tags sorted, gmsh's element count)."""
+    api.clear()
+    api.open(str(path))
+    types, tags, _ = api.model.mesh.getElements(3)
+    assert len(types) == 1, f"expected one hexahedron type, gmsh found {list(types)}"
+    t = int(types[0])
+    etags = np.sort(np.asarray(api.model.mesh.getElementsByType(t)[0], dtype=np.int64))
+    return t, etags
+
+
+def gmsh_min_det_jac(api, path) -> np.ndarray:
+    _, etags = gmsh_open_volume(api, path)
+    return np.asarray(api.model.mesh.getElementQualities(etags, "minDetJac"))
+
+
+def gmsh_volume(api, path, p: int) -> float:
+    """Volume of the opened .msh by gmsh's Gauss rule (exact for det J of degree 3p - 1 per axis)."""
+    t, etags = gmsh_open_volume(api, path)
+    lc, w = api.model.mesh.getIntegrationPoints(t, f"Gauss{3 * p}")
+    det = np.asarray(api.model.mesh.getJacobians(t, lc)[1]).reshape(etags.size, -1)
+    return float(np.sum(det @ np.asarray(w)))
+
+
+def describe_bad(q: np.ndarray, mesh=None, blocks=None) -> str:
+    bad = np.flatnonzero(q <= 0)
+    msg = f"{bad.size} of {q.size} elements minDetJac <= 0 (min {q.min():.3g}"
+    if mesh is not None:
+        bb = np.unique(mesh.cell_block[bad])
+        msg += f", in blocks {bb[:8].tolist()}"
+        if blocks is not None:
+            msg += f" of branches {np.unique(blocks.block_branch[bb]).tolist()} (-1: junction)"
+    return msg + ")"
+
+
+def polygon_factor(blocks) -> float:
+    """Area ratio of the inscribed n-gon to its circle, n = wall vertices around the inlet cap: the
+    trilinear blocks cut the round wall by straight chords, so their volume is about this factor
+    times the curved mesh's."""
+    from vesselhex.blocks.structure import FACE_CAP0, HEX_FACES
+
+    quads = blocks.hexes[:, HEX_FACES]  # (nb, 6, 4)
+    cap = np.unique(quads[blocks.face_tags == FACE_CAP0])
+    wall = np.unique(quads[blocks.face_tags == FACE_WALL])
+    n = np.intersect1d(cap, wall).size
+    return n * np.sin(2 * np.pi / n) / (2 * np.pi)
+
+
+SKELETONS = {
+    "straight": lambda: S.straight(radius=1.0, length=5.0),
+    "bifurcation": lambda: S.bifurcation(),
+    "T_90": lambda: S.bifurcation(90, 90),
+    "sharp_Y_20": lambda: S.bifurcation(10, 10),
+    "ratio_0.3": lambda: S.bifurcation(35, 35, 1.0, 0.3, 0.3),
+    "ratio_1": lambda: S.bifurcation(35, 35, 1.0, 1.0, 1.0),
+    "straight_ahead_3_70": lambda: S.bifurcation(3, 70, 1.0, 0.8, 0.6),
+    "out_of_plane": lambda: S.bifurcation(40, 40, 1.0, 0.8, 0.7, out_of_plane=45.0),
+}
+
+
+# ---------------------------------------------------------------- 1. SynthAorta, every (p, n_el)
+@pytest.mark.shared_data
+@pytest.mark.slow
+@pytest.mark.parametrize("p", ORDERS)
+@pytest.mark.parametrize("case", SYNTH_CASES)
+def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, case, p):
+    _, surface, blocks = surface_and_blocks(f"synth_{case}")
+    failures = []
+    for n_el in N_ELS:
+        mesh = generate_mesh(blocks, surface, order=p, n_el=n_el)
+        assert mesh.n_cells == blocks.n_blocks * n_el**3
+        path = tmp_path / f"case{case}_p{p}_n{n_el}.msh"
+        write_msh(path, mesh, binary=True)
+        q = gmsh_min_det_jac(gmsh_api, path)
+        assert q.size == mesh.n_cells
+        if not np.all(q > 0):
+            failures.append(f"n_el={n_el}: {describe_bad(q)}")
+        path.unlink()
+    assert not failures, f"SynthAorta case {case}, p={p}, {blocks.n_blocks} blocks: " + "; ".join(failures)
+
+
+# ---------------------------------------------------------------- 2. SynthAorta case 1 quality
+@pytest.mark.shared_data
+@pytest.mark.slow
+def test_synthaorta_case1_quality_p1_n8():
+    _, surface, blocks = surface_and_blocks("synth_1")
+    mesh = generate_mesh(blocks, surface, order=1, n_el=8)
+    s = Q.summarize(Q.scaled_jacobian(mesh))
+    figures = f"scaled Jacobian min {s['min']:.4f} median {s['median']:.4f} ({s['n']} elements; authors 0.11 / 0.96)"
+    print(figures)
+    assert s["median"] >= 0.95 and s["min"] >= 0.2, figures
+
+
+# ---------------------------------------------------------------- 3. quality vs VTK and gmsh
+def vtk_scaled_jacobian(points: np.ndarray, hex8: np.ndarray) -> np.ndarray:
+    vtk = pytest.importorskip("vtk")
+    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray, vtk_to_numpy
+
+    ug = vtk.vtkUnstructuredGrid()
+    pts = vtk.vtkPoints()
+    pts.SetData(numpy_to_vtk(np.ascontiguousarray(points, float), deep=True))
+    ug.SetPoints(pts)
+    ca = vtk.vtkCellArray()
+    off = np.arange(0, 8 * len(hex8) + 1, 8, dtype=np.int64)
+    ca.SetData(numpy_to_vtkIdTypeArray(off, deep=True),
+               numpy_to_vtkIdTypeArray(np.ascontiguousarray(hex8, np.int64).ravel(), deep=True))
+    ug.SetCells(vtk.VTK_HEXAHEDRON, ca)
+    f = vtk.vtkMeshQuality()
+    f.SetInputData(ug)
+    f.SetHexQualityMeasureToScaledJacobian()
+    f.Update()
+    return vtk_to_numpy(f.GetOutput().GetCellData().GetArray("Quality")).copy()
+
+
+def test_linear_scaled_jacobian_equals_vtk_on_pipeline_mesh():
+    res = mesh_skeleton(S.bifurcation(), order=1, n_el=2)
+    ours = Q.scaled_jacobian(res.mesh)
+    ref = vtk_scaled_jacobian(res.mesh.points, res.mesh.cells[:, tensor_to_vtk_hex(1)])
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-9)
+    assert res.report["scaled_jacobian"]["min"] == pytest.approx(ref.min(), abs=1e-9)
+    assert res.report["scaled_jacobian"]["median"] == pytest.approx(np.median(ref), abs=1e-9)
+
+
+def test_high_order_scaled_jacobian_equals_gmsh_on_pipeline_mesh(gmsh_api, tmp_path):
+    p = 2
+    res = mesh_skeleton(S.bifurcation(), order=p, n_el=2)
+    path = tmp_path / "bif_p2.msh"
+    write_msh(path, res.mesh, binary=True)
+    t, etags = gmsh_open_volume(gmsh_api, path)
+    assert t == GMSH_HEX_TYPES[p] and etags.size == res.mesh.n_cells
+    local = gmsh_api.model.mesh.getElementProperties(t)[4]  # the element's own nodes
+    jac, det, _ = gmsh_api.model.mesh.getJacobians(t, local)
+    J = np.asarray(jac).reshape(etags.size, -1, 3, 3)
+    sj_gmsh = (np.linalg.det(J) / np.prod(np.linalg.norm(J, axis=3), axis=2)).min(axis=1)
+    sj = Q.scaled_jacobian(res.mesh)
+    np.testing.assert_allclose(sj, sj_gmsh, rtol=0, atol=1e-9)
+    assert res.report["scaled_jacobian"]["min"] == pytest.approx(sj_gmsh.min(), abs=1e-9)
+    det = np.asarray(det).reshape(etags.size, -1)
+    np.testing.assert_allclose(Q.min_det_jacobian(res.mesh), det.min(axis=1), rtol=0,
+                               atol=1e-9 * np.abs(det).max())
+
+
+# ---------------------------------------------------------------- 4. wall nodes on the surface
+def wall_residuals(mesh, surface) -> np.ndarray:
+    nodes = np.unique(mesh.bfaces[mesh.bface_tag == FACE_WALL])
+    x = mesh.points[nodes]
+    v, g = surface.value_and_gradient(x)
+    return np.abs(v) / np.linalg.norm(g, axis=1) / surface.local_radius(x)
+
+
+@pytest.mark.parametrize("key", ["bifurcation", "synth_1"])
+def test_wall_nodes_on_convolution_surface(key):
+    _, surface, blocks = surface_and_blocks(key)
+    mesh = generate_mesh(blocks, surface, order=2, n_el=2)
+    r = wall_residuals(mesh, surface)
+    assert r.size > 0 and np.all(np.isfinite(r))
+    assert r.max() <= 1e-6, f"{np.count_nonzero(r > 1e-6)} of {r.size} wall nodes off the surface (max {r.max():.3g} radii)"
+
+
+# ---------------------------------------------------------------- 5. cylinder volume convergence
+def test_straight_skeleton_surface_is_exact_cylinder():
+    R, L = 1.0, 5.0
+    surface = ConvolutionSurface(S.straight(R, L), level=DEFAULT_LEVEL)
+    th = np.linspace(0, 2 * np.pi, 17)
+    z = np.linspace(0, L, 11)
+    T, Z = np.meshgrid(th, z)
+    x = np.stack([R * np.cos(T).ravel(), R * np.sin(T).ravel(), Z.ravel()], axis=1)
+    v, g = surface.value_and_gradient(x)
+    assert np.abs(v / np.linalg.norm(g, axis=1)).max() <= 1e-12
+
+
+@pytest.mark.parametrize("p", ORDERS)
+def test_cylinder_volume_converges(gmsh_api, tmp_path, p):
+    R, L = 1.0, 5.0
+    exact = np.pi * R * R * L
+    n_els = (1, 2, 4) if p > 1 else (2, 4, 8)
+    _, surface, blocks = surface_and_blocks("straight")
+    err = []
+    for n_el in n_els:
+        mesh = generate_mesh(blocks, surface, order=p, n_el=n_el)
+        path = tmp_path / f"cyl_{p}_{n_el}.msh"
+        write_msh(path, mesh, binary=True)
+        err.append(abs(gmsh_volume(gmsh_api, path, p) - exact) / exact)
+    rates = np.log2(np.array(err[:-1]) / np.array(err[1:]))
+    msg = f"p={p}: relative volume errors {['%.3e' % e for e in err]} at n_el {n_els}, rates {np.round(rates, 2).tolist()}"
+    print(msg)
+    assert err[-1] < err[0] and np.all(rates >= p + 1 - 0.1), msg
+
+
+# ---------------------------------------------------------------- 6. .vtu (VTK) vs .msh (gmsh) volume
+def vtk_lagrange_volume(path) -> float:
+    """Volume of a .vtu of Lagrange hexahedra with VTK's own shape functions and node order."""
+    vtk = pytest.importorskip("vtk")
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    rd = vtk.vtkXMLUnstructuredGridReader()
+    rd.SetFileName(str(path))
+    rd.Update()
+    ug = rd.GetOutput()
+    types = np.unique(vtk_to_numpy(ug.GetCellTypes()))
+    assert types.tolist() == [vtk.VTK_LAGRANGE_HEXAHEDRON], types
+    cells = ug.GetCells()
+    off = vtk_to_numpy(cells.GetOffsetsArray())
+    npc = int(off[1] - off[0])
+    conn = vtk_to_numpy(cells.GetConnectivityArray()).reshape(-1, npc)
+    X = vtk_to_numpy(ug.GetPoints().GetData())[conn]  # (ne, npc, 3)
+    cell = ug.GetCell(0)
+    order = round(npc ** (1 / 3)) - 1
+    g, w = np.polynomial.legendre.leggauss(2 * order)
+    g, w = 0.5 * (g + 1), 0.5 * w  # on [0, 1]
+    vol = 0.0
+    for a, wa in zip(g, w):
+        for b, wb in zip(g, w):
+            for c, wc in zip(g, w):
+                d = [0.0] * (3 * npc)
+                cell.InterpolateDerivs([a, b, c], d)
+                D = np.asarray(d).reshape(npc, 3)  # VTK interleaves: d N_k / d (r, s, t)
+                J = np.einsum("kd,ekx->exd", D, X)
+                vol += wa * wb * wc * np.linalg.det(J).sum()
+    return float(vol)
+
+
+def test_vtu_and_msh_same_volume(gmsh_api, tmp_path):
+    p = 2
+    res = mesh_skeleton(S.bifurcation(), order=p, n_el=2)
+    write_msh(tmp_path / "b.msh", res.mesh, binary=False)
+    write_vtu(tmp_path / "b.vtu", res.mesh, {"scaled_jacobian": Q.scaled_jacobian(res.mesh)})
+    v_msh = gmsh_volume(gmsh_api, tmp_path / "b.msh", p)
+    v_vtu = vtk_lagrange_volume(tmp_path / "b.vtu")
+    assert v_vtu == pytest.approx(v_msh, rel=1e-9)
+    # the block structure is a coarse trilinear version of the same vessel (chords instead of arcs)
+    v_blocks = checks.block_volume(res.blocks.vertices, res.blocks.hexes)
+    assert v_blocks == pytest.approx(polygon_factor(res.blocks) * v_msh, rel=0.05)
+
+
+# ---------------------------------------------------------------- 8. bifurcation family
+FAMILY = ["T_90", "sharp_Y_20", "ratio_0.3", "ratio_1", "straight_ahead_3_70", "out_of_plane"]
+
+
+@pytest.mark.parametrize("key", FAMILY)
+def test_bifurcation_family(gmsh_api, tmp_path, key):
+    _, surface, blocks = surface_and_blocks(key)
+    V, H = blocks.vertices, blocks.hexes
+    cj = checks.corner_jacobians(V, H)
+    assert cj.min() > 0, f"{key}: {int((cj <= 0).any(axis=1).sum())} blocks with corner Jacobian <= 0 (min {cj.min():.3g})"
+    keys = checks.face_keys(H)
+    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    per_face = counts[inv.reshape(-1)].reshape(-1, 6)
+    assert counts.max() <= 2, f"{key}: a block face is shared by {counts.max()} blocks"
+    interior = blocks.face_tags == FACE_INTERIOR
+    assert np.all(per_face[interior] == 2), f"{key}: {int((per_face[interior] != 2).sum())} interior faces not shared by two blocks"
+    assert np.all(per_face[~interior] == 1), f"{key}: tagged boundary faces used twice"
+    assert checks.boundary_euler(H, blocks.face_tags) == 2
+    assert len(blocks.cap_names) == 3
+
+    mesh = generate_mesh(blocks, surface, order=2, n_el=2)
+    path = tmp_path / f"{key}.msh"
+    write_msh(path, mesh, binary=True)
+    q = gmsh_min_det_jac(gmsh_api, path)
+    v_mesh = gmsh_volume(gmsh_api, path, 2)
+    v_blocks = checks.block_volume(V, H)
+    f = polygon_factor(blocks)
+    print(f"{key}: {blocks.n_blocks} blocks, volume blocks {v_blocks:.5g}, mesh {v_mesh:.5g}, "
+          f"ratio {v_blocks / v_mesh:.4f} (inscribed polygon {f:.4f}); gmsh minDetJac min {q.min():.4g}")
+    assert np.all(q > 0), f"{key}: {describe_bad(q, mesh, blocks)}"
+    assert v_blocks == pytest.approx(f * v_mesh, rel=0.05), f"{key}: blocks {v_blocks:.4g} vs mesh {v_mesh:.4g} x {f:.4f}"
+    # linear single-element mesh = the blocks with their (already projected) wall vertices
+    m1 = generate_mesh(blocks, surface, order=1, n_el=1)
+    assert Q.min_det_jacobian(m1).min() > 0
