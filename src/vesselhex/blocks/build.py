@@ -43,6 +43,8 @@ class BlockOptions:
                  [1/clean_ratio, clean_ratio] x the radius (a single, round lumen).
     margin:      extra distance added beyond that clean position.
     min_gap:     smallest distance between consecutive sections.
+    merge:       bifurcations joined by a branch shorter than merge x (sum of their radii) are
+                 meshed as one junction of higher degree (0 disables merging).
     inlet:       skeleton point id of the inlet terminal (default: the terminal of largest radius,
                  or the one named "inlet" in the skeleton).
     """
@@ -51,6 +53,8 @@ class BlockOptions:
     clean_ratio: float = 1.3
     margin: float = 0.25
     min_gap: float = 0.35
+    merge: float = 1.0
+    merge_by: str = "point"
     inlet: int | None = None
 
     def check(self) -> None:
@@ -110,6 +114,143 @@ def branch_paths(sk: Skeleton) -> list[np.ndarray]:
     return paths
 
 
+def _reference_direction(u: np.ndarray) -> np.ndarray:
+    """Unit reference-line direction of a junction from its unit branch directions u (n, 3):
+    d = u1 x u2 + u2 x u3 + u3 x u1 for a bifurcation (the common line of the three bisecting
+    planes); for n > 3 the normal of the plane that best contains all directions."""
+    if len(u) == 3:
+        d = np.cross(u[0], u[1]) + np.cross(u[1], u[2]) + np.cross(u[2], u[0])
+    else:
+        d = np.linalg.eigh(u.T @ u)[1][:, 0]
+    if np.linalg.norm(d) < 1e-6:
+        c = np.cross(u[0], u[1])
+        d = c if np.linalg.norm(c) > 1e-6 else any_perpendicular(u[0])
+    return d / np.linalg.norm(d)
+
+
+def _hubs(sk: Skeleton, paths: list[np.ndarray], opt):
+    """Junction hubs. Bifurcations closer to each other than the sum of their radii (times
+    opt.merge) are merged into one hub of higher degree, centred on the cluster's middle junction;
+    the branches between them disappear and the branches leaving the cluster start at the centre
+    (their polyline runs through the cluster, and no section is placed before they leave it).
+    A merged hub is centred at the point of the cluster's internal polyline nearest to the
+    centroid of its junctions (a new point appended to the point arrays).
+    Returns (points, radii, degrees) extended by the hub centres, the new branch paths, and hubs
+    {point, out (first points outside), branch_end {slot: (branch, end)}, prefix {slot: arc length
+    inside the cluster}}."""
+    P, R = sk.points, sk.radii
+    deg = sk.degree()
+    nbrs = sk.neighbours()
+    jun = np.flatnonzero(deg >= 3)
+    parent = {int(j): int(j) for j in jun}
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    internal = set()
+    for b, path in enumerate(paths):
+        a, c = int(path[0]), int(path[-1])
+        if deg[a] >= 3 and deg[c] >= 3:
+            L = float(np.linalg.norm(np.diff(P[path], axis=0), axis=1).sum())
+            # the smallest branch at each junction sets how far its opening reaches along the others
+            ra = min(float(R[n]) for n in nbrs[a] if n not in (path[1],)) if opt.merge_by == "branch" else R[a]
+            rc = min(float(R[n]) for n in nbrs[c] if n not in (path[-2],)) if opt.merge_by == "branch" else R[c]
+            if L < opt.merge * (ra + rc):
+                internal.add(b)
+                parent[find(a)] = find(c)
+    clusters: dict[int, list[int]] = {}
+    for j in jun:
+        clusters.setdefault(find(int(j)), []).append(int(j))
+    # tree paths inside each cluster (through the internal branches)
+    adj: dict[int, list[tuple[int, np.ndarray]]] = {}
+    for b in internal:
+        path = paths[b]
+        for a_, c_ in zip(path[:-1], path[1:]):
+            adj.setdefault(int(a_), []).append((int(c_), np.array([a_, c_])))
+            adj.setdefault(int(c_), []).append((int(a_), np.array([c_, a_])))
+    centre_of, route = {}, {}
+    P_ext, R_ext = [P], [R]
+    n_ext = len(P)
+    for root, members in clusters.items():
+        if len(members) > 1:
+            ctr = np.mean(P[members], axis=0)
+            # nearest point to the centroid on the cluster's internal segments
+            best = None
+            for b in internal:
+                path = paths[b]
+                if find(int(path[0])) != root:
+                    continue
+                for a_, c_ in zip(path[:-1], path[1:]):
+                    e = P[c_] - P[a_]
+                    t = float(np.clip((ctr - P[a_]) @ e / (e @ e), 0.0, 1.0))
+                    q = P[a_] + t * e
+                    dist = float(np.linalg.norm(q - ctr))
+                    if best is None or dist < best[0]:
+                        best = (dist, int(a_), int(c_), t, q)
+            _, a_, c_, t, q = best
+            centre = n_ext
+            n_ext += 1
+            P_ext.append(q[None])
+            R_ext.append(np.array([R[a_] + t * (R[c_] - R[a_])]))
+            adj.setdefault(centre, []).extend([(a_, np.array([centre, a_])), (c_, np.array([centre, c_]))])
+            adj[a_] = [(x, pth) for x, pth in adj.get(a_, []) if x != c_] + [(centre, np.array([a_, centre]))]
+            adj[c_] = [(x, pth) for x, pth in adj.get(c_, []) if x != a_] + [(centre, np.array([c_, centre]))]
+            import warnings as _w
+            _w.warn(f"{len(members)} bifurcations closer than their radii near "
+                    f"{np.round(q, 3).tolist()} are meshed as one junction of degree {len(members) + 2}",
+                    stacklevel=4)
+        else:
+            centre = members[0]
+        # walk from the centre through the cluster's internal points: route[m] = centre -> m
+        route[centre] = np.array([centre])
+        todo = [centre]
+        while todo:
+            a = todo.pop()
+            for c, path in adj.get(a, []):
+                if c not in route:
+                    route[c] = np.concatenate([route[a], path[1:]])
+                    todo.append(c)
+        for m in members:
+            centre_of[m] = centre
+    P = np.concatenate(P_ext)
+    R = np.concatenate(R_ext)
+    new_paths = []
+    hubs: dict[int, dict] = {}
+    for b, path in enumerate(paths):
+        if b in internal:
+            continue
+        path = np.asarray(path)
+        prefixes = [0.0, 0.0]
+        for end in (0, 1):
+            pt = int(path[0] if end == 0 else path[-1])
+            if deg[pt] >= 3 and centre_of[pt] != pt:
+                pre = route[pt]
+                path = np.concatenate([pre, path[1:]]) if end == 0 else np.concatenate([path[:-1], pre[::-1]])
+                prefixes[end] = float(np.linalg.norm(np.diff(P[pre], axis=0), axis=1).sum())
+        nb = len(new_paths)
+        new_paths.append(path)
+        for end in (0, 1):
+            pt = int(path[0] if end == 0 else path[-1])
+            if pt >= len(deg) or deg[pt] >= 3:
+                hub = hubs.setdefault(pt, dict(point=pt, out=[], branch_end={}, prefix={}))
+                k = len(hub["out"])
+                # first point of the branch outside the cluster
+                pre_len = prefixes[end]
+                seq = path if end == 0 else path[::-1]
+                s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P[seq], axis=0), axis=1))])
+                idx = int(np.searchsorted(s, pre_len + 1e-12 * (1 + pre_len)))
+                hub["out"].append(int(seq[min(idx, len(seq) - 1)]))
+                hub["branch_end"][k] = (nb, end)
+                hub["prefix"][k] = pre_len
+    deg_ext = np.concatenate([deg, np.zeros(len(P) - len(deg), dtype=deg.dtype)])
+    for k, hub in hubs.items():
+        deg_ext[k] = max(deg_ext[k], len(hub["out"]))
+    return P, R, deg_ext, new_paths, [hubs[k] for k in sorted(hubs)]
+
+
 def _branch_radii(R: np.ndarray, path: np.ndarray, deg: np.ndarray) -> np.ndarray:
     """Radii along a branch; at a bifurcation end the branch keeps its own radius (the smaller of
     the junction's and its neighbour's), as the convolution surface does (junction_radius="branch")."""
@@ -162,35 +303,26 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     P, R = sk.points, sk.radii
     deg = sk.degree()
     nbrs = sk.neighbours()
-    if np.any(deg > 3):
-        raise OptionError("only bifurcations (degree <= 3) are supported")
     paths = branch_paths(sk)
+    P, R, deg, paths, hubs = _hubs(sk, paths, opt)
     lines = [Polyline(P[p], _branch_radii(R, p, deg)) for p in paths]
-    junctions = np.flatnonzero(deg == 3)
-    jindex = {int(j): k for k, j in enumerate(junctions)}
+    for hub in hubs:  # a merged cluster's branches start inside it: no section before they leave it
+        for slot, (b, end) in hub["branch_end"].items():
+            hub.setdefault("inside", {})[slot] = hub["prefix"].get(slot, 0.0)
 
     # --- junction frames: reference direction d and the angular order of the branches around it
     jinfo = []
-    for j in junctions:
-        u = P[nbrs[j]] - P[j]
+    for hub in hubs:
+        u = P[hub["out"]] - P[hub["point"]]
         u /= np.linalg.norm(u, axis=1, keepdims=True)
-        d = np.cross(u[0], u[1]) + np.cross(u[1], u[2]) + np.cross(u[2], u[0])
-        if np.linalg.norm(d) < 1e-6:  # three (nearly) coplanar-through-X directions: any normal
-            d = np.cross(u[0], u[1]) if np.linalg.norm(np.cross(u[0], u[1])) > 1e-6 else any_perpendicular(u[0])
-        d /= np.linalg.norm(d)
+        d = _reference_direction(u)
         w = u - (u @ d)[:, None] * d
         w /= np.linalg.norm(w, axis=1, keepdims=True)
         b2 = np.cross(d, w[0])
         ang = np.arctan2(w @ b2, w @ w[0]) % (2 * np.pi)
-        jinfo.append(dict(point=int(j), X=P[j].copy(), d=d, nbrs=np.asarray(nbrs[j]), u=u, order=np.argsort(ang),
-                          ang=ang, branch_end={}))
-    # branch ends at junctions: (branch, end) with end 0 = start of path, 1 = end of path
-    for b, path in enumerate(paths):
-        for end, (pt, nxt) in enumerate(((path[0], path[1]), (path[-1], path[-2]))):
-            if deg[pt] == 3:
-                info = jinfo[jindex[int(pt)]]
-                slot = int(np.flatnonzero(info["nbrs"] == nxt)[0])
-                info["branch_end"][slot] = (b, end)
+        ang[0] = 0.0
+        hub.update(X=P[hub["point"]].copy(), d=d, u=u, order=np.argsort(ang, kind="stable"), ang=ang)
+        jinfo.append(hub)
 
     # --- clearance: distance from each junction to its branches' first sections
     clear = _junction_clearances(surface, lines, paths, jinfo, deg, opt)
@@ -413,8 +545,11 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
                 sin = max(np.sqrt(1 - cos * cos), 0.05)
                 geo = max(geo, (r_j + r_i * cos) / sin)
             other_end = paths[b][-1] if end == 0 else paths[b][0]
-            tmax = (0.5 if deg[other_end] == 3 else 0.9) * pl.length
-            t0 = min(max(0.5 * r_i, geo), tmax)
+            tmax = (0.5 if deg[other_end] >= 3 else 0.9) * pl.length
+            inside = info.get("inside", {}).get(slot, 0.0)
+            if inside > 0:
+                tmax = max(tmax, min(0.9 * pl.length, inside + 3 * r_i))
+            t0 = min(max(0.5 * r_i + inside, geo), tmax)
             step = max(0.15 * r_i, (tmax - t0) / 60.0)
             ts = np.unique(np.clip(t0 + step * np.arange(61), None, tmax))
             queries.append(((b, end), pl, end == 1, ts, r_i, tmax))
@@ -446,21 +581,21 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
                           f"cross-section found along a branch within {tmax:.3g}; mesh quality may suffer",
                           stacklevel=3)
         out[key] = float(min(t_clean + opt.margin * r_i, tmax))
-    _separate_footprints(out, lines, paths, jinfo, deg, opt)
+    _separate_footprints(out, lines, paths, jinfo, deg, opt, surface)
     return out
 
 
-def _separate_footprints(D, lines, paths, jinfo, deg, opt, kappa: float = 0.85, max_iter: int = 80):
-    """Push first sections out along their branches until, around each junction's reference line,
-    consecutive half-sections do not overlap: atan(r_i / D_i) + atan(r_j / D_j) <= kappa * sector_ij.
-    (The half-tube between branches i and j sweeps that sector; overlapping halves would fold it.)"""
+def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: float = 0.85,
+                         max_iter: int = 80):
+    """Push first sections out along their branches until every half-tube of every junction can be
+    laid out without folding. Seen along the reference line (projection onto the plane normal to d),
+    the half-tube between consecutive branches i, j is two quads (M, C_i, A_i, W) and (M, W, A_j, C_j):
+    M the junction centre, C the section centres, A the apexes of the facing half-sections and W the
+    middle section's wall point, on the wall along the bisector of the apexes. Both quads must be
+    convex, and the half-sections' angular footprints atan(r_i / |C_i - M|) must fit in kappa x sector."""
     def tmax_of(b, end):
         other = paths[b][-1] if end == 0 else paths[b][0]
-        return (0.5 if deg[other] == 3 else 0.9) * lines[b].length
-
-    def radius_at(b, end, t):
-        pl = lines[b]
-        return float(pl.at(np.array([t if end == 0 else pl.length - t]))[1][0])
+        return (0.5 if deg[other] >= 3 else 0.9) * lines[b].length
 
     def effective(b, end):
         pl = lines[b]
@@ -472,28 +607,88 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, kappa: float = 0.85, 
                 return pl.length * da / (da + db)
         return D[(b, end)]
 
+    def section(b, end):
+        pl = lines[b]
+        t = effective(b, end)
+        c, r, tan = pl.at(np.array([t if end == 0 else pl.length - t]))
+        return c[0], float(r[0]), tan[0] * (1.0 if end == 0 else -1.0)
+
+    def cross2(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    def convex(q):
+        z = [cross2(q[k], q[(k + 1) % 4], q[(k + 2) % 4]) for k in range(4)]
+        return min(z) > 0
+
+    def grow(ends, weight):
+        for idx in np.argsort(weight)[::-1]:
+            b, end = ends[idx]
+            cap = tmax_of(b, end)
+            if D[(b, end)] < cap * (1 - 1e-9):
+                r = float(lines[b].r[0] if end == 0 else lines[b].r[-1])
+                D[(b, end)] = min(cap, 1.08 * D[(b, end)] + 0.05 * r)
+                return True
+        return False
+
     for _ in range(max_iter):
         changed = False
+        pairs = []
         for info in jinfo:
             order = [int(s) for s in info["order"]]
+            X, d = info["X"], info["d"]
+            b1 = np.cross(d, any_perpendicular(d))
+            b0 = np.cross(b1, d)
             for k in range(len(order)):
                 si, sj = order[k], order[(k + 1) % len(order)]
-                sector = (info["ang"][sj] - info["ang"][si]) % (2 * np.pi)
                 ends = [info["branch_end"][si], info["branch_end"][sj]]
-                foot = []
-                for (b, end) in ends:
-                    t = effective(b, end)
-                    foot.append(np.arctan2(radius_at(b, end, t), t))
-                if foot[0] + foot[1] <= kappa * sector:
-                    continue
-                # grow the branch with the larger footprint that still has room
-                for idx in np.argsort(foot)[::-1]:
-                    b, end = ends[idx]
-                    cap = tmax_of(b, end)
-                    if D[(b, end)] < cap * (1 - 1e-9):
-                        D[(b, end)] = min(cap, 1.08 * D[(b, end)] + 0.02 * radius_at(b, end, D[(b, end)]))
-                        changed = True
-                        break
+                secs = [section(b, e) for b, e in ends]
+                pairs.append((info, X, d, b0, b1, si, sj, ends, secs))
+        if not pairs:
+            return
+        # apex rays: from each section centre, in-plane, towards the neighbouring branch
+        o, dirs, tm = [], [], []
+        for info, X, d, b0, b1, si, sj, ends, secs in pairs:
+            for (c, r, n_out), sign in zip(secs, (1.0, -1.0)):
+                ed = d - (d @ n_out) * n_out
+                ed /= np.linalg.norm(ed)
+                o.append(c)
+                dirs.append(sign * np.cross(ed, n_out))
+                tm.append(2.5 * r)
+        t, hit = _rays(surface, np.array(o), np.array(dirs), np.array(tm))
+        t = np.where(hit, t, np.array(tm) / 2.5)
+        apex = np.array(o) + t[:, None] * np.array(dirs)
+        # middle rays along the bisector of the apexes
+        mo, md, mt = [], [], []
+        for p_i, (info, X, d, b0, b1, si, sj, ends, secs) in enumerate(pairs):
+            ai = np.arctan2((apex[2 * p_i] - X) @ b1, (apex[2 * p_i] - X) @ b0)
+            aj = np.arctan2((apex[2 * p_i + 1] - X) @ b1, (apex[2 * p_i + 1] - X) @ b0)
+            phi = ai + 0.5 * ((aj - ai) % (2 * np.pi))
+            mo.append(X)
+            md.append(np.cos(phi) * b0 + np.sin(phi) * b1)
+            mt.append(3.0 * max(np.linalg.norm(secs[0][0] - X), np.linalg.norm(secs[1][0] - X)) + 3 * secs[0][1])
+        tw, hw = _rays(surface, np.array(mo), np.array(md), np.array(mt))
+        for p_i, (info, X, d, b0, b1, si, sj, ends, secs) in enumerate(pairs):
+            sector = (info["ang"][sj] - info["ang"][si]) % (2 * np.pi)
+            foot = [np.arctan2(r, np.linalg.norm(c - X)) for c, r, _ in secs]
+
+            def pr(x):
+                v = x - X
+                return np.array([v @ b0, v @ b1])
+
+            ok = foot[0] + foot[1] <= kappa * sector
+            if ok and hw[p_i]:
+                W = X + tw[p_i] * np.asarray(md[p_i])
+                qi = [pr(X), pr(secs[0][0]), pr(apex[2 * p_i]), pr(W)]
+                qj = [pr(X), pr(W), pr(apex[2 * p_i + 1]), pr(secs[1][0])]
+                ok = convex(qi) and convex(qj)
+            if _DEBUG and not ok:
+                print("pair", info["point"], si, sj, "sector", round(np.degrees(sector), 1), "foot",
+                      np.round(np.degrees(foot), 1), "D", [round(D[e], 2) for e in ends],
+                      "caps", [round(tmax_of(*e), 2) for e in ends], "tw", round(float(tw[p_i]), 2),
+                      "secdist", [round(float(np.linalg.norm(c - X)), 2) for c, _, _ in secs],
+                      "ends", [int(paths[b][-1] if e == 0 else paths[b][0]) for b, e in ends])
+            if not ok and grow(ends, foot):
+                changed = True
         if not changed:
             break
 
@@ -544,8 +739,9 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
         v = v - (v @ d) * d
         return float(np.arctan2(v @ b1, v @ b0))
 
-    for k in range(3):
-        kn = (k + 1) % 3
+    nh = len(slots)
+    for k in range(nh):
+        kn = (k + 1) % nh
         hi = halves[(k, +1)]
         hj = halves[(kn, -1)]
         allv = sec_v.reshape(-1, 3)
