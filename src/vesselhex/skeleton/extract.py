@@ -93,9 +93,13 @@ def wall_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, cap_faces: np.nda
     not their distance to the cap plane). Returns (wall distance (k,), signed distance (k,), < 0 inside).
     """
     P = np.ascontiguousarray(P, dtype=np.float64)
-    s, _, _, _ = igl.signed_distance(P, V, F)
+    # igl's default (winding-number) sign mode scales the returned distance: take only the sign
+    # from it and the distance from the closest point it returns
+    s, _, C, _ = igl.signed_distance(P, V, F)
+    d = np.linalg.norm(P - C, axis=1)
+    s = np.where(s < 0, -d, d)
     if cap_faces is None or len(cap_faces) == 0:
-        return np.abs(s), s
+        return d, s
     wall = np.ones(F.shape[0], dtype=bool)
     wall[np.asarray(cap_faces, dtype=np.int64)] = False
     d2, _, _ = igl.point_mesh_squared_distance(P, V, np.ascontiguousarray(F[wall]))
@@ -258,19 +262,30 @@ def _branches(adj: list[set], alive: np.ndarray) -> list[list[int]]:
 
 
 # ----------------------------------------------------------------------------- resampling
-def _resample(P: np.ndarray, R: np.ndarray, spacing: float, smooth_iter: int) -> np.ndarray:
-    """Smooth the interior of polyline P (k, 3) and resample it at spacing x radius.
-
-    Returns the (q, 3) interior points (end points excluded: they are shared nodes).
-    """
+def _densify(P: np.ndarray, R: np.ndarray, spacing: float, smooth_iter: int) -> np.ndarray:
+    """Smooth the interior of polyline P (k, 3) and subdivide it finely (steps ~0.2 x spacing x R)."""
     P = P.copy()
     for _ in range(smooth_iter):
         if len(P) < 3:
             break
         P[1:-1] = 0.25 * P[:-2] + 0.5 * P[1:-1] + 0.25 * P[2:]
     seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
-    # radii collapse near a closed end (distance to the end wall): do not crowd points there
-    R = np.maximum(R, 0.5 * np.median(R))
+    Rm = np.maximum(np.minimum(R[1:], R[:-1]), 1e-300)
+    m = np.maximum(1, np.ceil(seg / (0.2 * spacing * Rm))).astype(np.int64)
+    t = np.concatenate([np.arange(mi) / mi + i for i, mi in enumerate(m)] + [[len(P) - 1.0]])
+    i = np.minimum(t.astype(np.int64), len(P) - 2)
+    f = (t - i)[:, None]
+    return (1 - f) * P[i] + f * P[i + 1]
+
+
+def _resample(P: np.ndarray, R: np.ndarray, spacing: float) -> np.ndarray:
+    """Interior points (q, 3) of the dense polyline P (k, 3) resampled at spacing x radius R (k,).
+
+    End points are excluded (they are shared nodes). Radii below 0.05 x the branch median (the
+    distance to a closed end's wall) are raised to it so points do not crowd into the end.
+    """
+    R = np.maximum(R, 0.05 * np.median(R))
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
     Rm = np.maximum(0.5 * (R[1:] + R[:-1]), 1e-300)
     tau = np.r_[0.0, np.cumsum(seg / (spacing * Rm))]
     n_seg = max(1, int(round(tau[-1])))
@@ -399,8 +414,15 @@ def extract_skeleton(
     pts = [pos[end_nodes]]
     n_pts = len(end_nodes)
     out_edges = []
-    for path in branches:
-        inner = _resample(pos[path], rad[path], spacing, smooth_iter)
+    dense = [_densify(pos[path], rad[path], spacing, smooth_iter) for path in branches]
+    dense_r, _ = wall_distance(np.concatenate(dense), V0, F0, cap_faces)
+    dense_r = np.split(dense_r, np.cumsum([len(d) for d in dense])[:-1])
+    is_cap = set(cap_nodes)
+    for path, P, R in zip(branches, dense, dense_r):
+        for end, idx in ((path[0], 0), (path[-1], -1)):
+            if end in is_cap:
+                R[idx] = rad[end]
+        inner = _resample(P, R, spacing)
         ids = [new_id[path[0]]] + list(range(n_pts, n_pts + len(inner))) + [new_id[path[-1]]]
         n_pts += len(inner)
         pts.append(inner)
