@@ -17,6 +17,7 @@ from vesselhex import quality as Q
 from vesselhex.blocks import checks
 from vesselhex.blocks.build import build_blocks
 from vesselhex.blocks.structure import FACE_INTERIOR, FACE_WALL
+from vesselhex.errors import MeshingError
 from vesselhex.implicit.convolution import ConvolutionSurface
 from vesselhex.io.msh import write_msh
 from vesselhex.io.ordering import GMSH_HEX_TYPES, tensor_to_vtk_hex
@@ -128,15 +129,23 @@ SKELETONS = {
 def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, case, p):
     _, surface, blocks = surface_and_blocks(f"synth_{case}")
     failures = []
+    cj = checks.corner_jacobians(blocks.vertices, blocks.hexes)
+    if cj.min() <= 0:
+        bad = np.flatnonzero((cj <= 0).any(axis=1))
+        failures.append(f"{bad.size} blocks with a corner Jacobian <= 0 (min {cj.min():.3g}): {bad[:8].tolist()}")
     for n_el in N_ELS:
-        mesh = generate_mesh(blocks, surface, order=p, n_el=n_el)
+        try:
+            mesh = generate_mesh(blocks, surface, order=p, n_el=n_el)
+        except MeshingError as exc:  # keep going: the other n_el tell more
+            failures.append(f"n_el={n_el}: MeshingError: {exc}")
+            continue
         assert mesh.n_cells == blocks.n_blocks * n_el**3
         path = tmp_path / f"case{case}_p{p}_n{n_el}.msh"
         write_msh(path, mesh, binary=True)
         q = gmsh_min_det_jac(gmsh_api, path)
         assert q.size == mesh.n_cells
         if not np.all(q > 0):
-            failures.append(f"n_el={n_el}: {describe_bad(q)}")
+            failures.append(f"n_el={n_el}: {describe_bad(q, mesh, blocks)}")
         path.unlink()
     assert not failures, f"SynthAorta case {case}, p={p}, {blocks.n_blocks} blocks: " + "; ".join(failures)
 
