@@ -219,12 +219,13 @@ def wall_residuals(mesh, surface) -> np.ndarray:
     return np.abs(v) / np.linalg.norm(g, axis=1) / surface.local_radius(x)
 
 
-@pytest.mark.parametrize("key", ["bifurcation", "synth_1"])
+@pytest.mark.parametrize("key", ["bifurcation", pytest.param("synth_1", marks=pytest.mark.shared_data)])
 def test_wall_nodes_on_convolution_surface(key):
     _, surface, blocks = surface_and_blocks(key)
     mesh = generate_mesh(blocks, surface, order=2, n_el=2)
     r = wall_residuals(mesh, surface)
     assert r.size > 0 and np.all(np.isfinite(r))
+    print(f"{key}: {r.size} wall nodes, max |F - c| / |grad F| = {r.max():.2e} local radii")
     assert r.max() <= 1e-6, f"{np.count_nonzero(r > 1e-6)} of {r.size} wall nodes off the surface (max {r.max():.3g} radii)"
 
 
