@@ -202,3 +202,55 @@ def _illinois(surface, o, d, lo, hi, flo, fhi, width_tol, max_iter: int = 100) -
     a, b, fa, fb = lo[rest], hi[rest], vlo[rest], vhi[rest]
     result[rest] = np.clip(b - fb * (b - a) / (fb - fa), a, b)
     return result
+
+
+def directional_project(
+    surface,
+    x: np.ndarray,
+    directions: np.ndarray,
+    scale: np.ndarray | float | None = None,
+    tol: float = 1e-9,
+    max_iter: int = 30,
+    max_step: float = 0.5,
+) -> Projection:
+    """Move each point along its own line x + t * direction onto {value = 0} (1-D Newton on t).
+
+    Keeps the spacing of points laid out on a patch (projecting along the patch normal), where
+    closest-point projection bunches them in concave or strongly curved regions.
+    directions: (n, 3), need not be unit. Points whose line meets the surface at a grazing angle
+    (|grad . dir| < 0.2 |grad|) or that do not converge fall back to newton_project.
+    """
+    x = _as_points(x).copy()
+    n = x.shape[0]
+    sc = default_scale(surface, x, scale)
+    dirs = _as_points(directions, "directions")
+    dirs = dirs / np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-300)
+    converged = np.zeros(n, dtype=bool)
+    residual = np.full(n, np.inf)
+    active = np.arange(n)
+    start = x.copy()
+    for _ in range(max_iter):
+        if active.size == 0:
+            break
+        v, g = _value_and_gradient(surface, x[active])
+        gn = np.linalg.norm(g, axis=1)
+        gd = np.einsum("ij,ij->i", g, dirs[active])
+        dist = np.abs(v) / np.maximum(gn, 1e-300)
+        done = np.isfinite(dist) & (dist <= tol * sc[active])
+        converged[active[done]] = True
+        residual[active[done]] = dist[done]
+        grazing = ~(np.abs(gd) >= 0.2 * gn) | ~np.isfinite(gd)
+        keep = ~done & ~grazing
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = np.where(keep, -v / np.where(keep, gd, 1.0), 0.0)
+        lim = max_step * sc[active]
+        step = np.clip(step, -lim, lim)
+        x[active] += step[:, None] * dirs[active]
+        active = active[keep]
+    rest = np.flatnonzero(~converged)
+    if rest.size:
+        p = newton_project(surface, start[rest], sc[rest], tol=tol)
+        x[rest] = p.points
+        converged[rest] = p.converged
+        residual[rest] = p.residual
+    return Projection(x, converged, residual)

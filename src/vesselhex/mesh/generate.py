@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 
 from vesselhex.blocks.structure import FACE_INTERIOR, BlockStructure
+from vesselhex.implicit.projection import directional_project
 from vesselhex.errors import MeshingError, OptionError
 from vesselhex.implicit.base import ImplicitSurface
 from vesselhex.mesh.distribution import Distribution, EdgeDistributions, edge_parameters
@@ -101,14 +102,23 @@ def generate_mesh(
     if we.size and n > 2:
         cap = topo.edge_cap[we]
         where = lambda bad: _edge_blocks(topo, we[bad])  # noqa: E731
+        # project along the surface normal (averaged over the ends, made normal to the curve):
+        # closest-point projection would slide nodes along long, strongly curved edges
+        g0, g1 = _unit_normals(surface, x0[we]), _unit_normals(surface, x1[we])
+        chord = x1[we] - x0[we]
         mid = proj.project(0.5 * (x0[we] + x1[we]), 0.5 * (vscale[e0[we]] + vscale[e1[we]]), cap,
-                           cap_normal, "wall edge midpoints", where)
+                           cap_normal, "wall edge midpoints", where,
+                           directions=_normal_to(g0 + g1, chord))
         curve = edge_quadratic(x0[we], mid, x1[we], tpar[we])  # (nw, n, 3)
         inner = curve[:, 1:-1].reshape(-1, 3)
         m = n - 2
         rep = np.repeat(np.arange(we.size), m)
+        tt = tpar[we, 1:-1][..., None]
+        tangent = (4 * tt - 3) * x0[we][:, None] + (4 - 8 * tt) * mid[:, None] + (4 * tt - 1) * x1[we][:, None]
+        nrm = (1 - tt) * g0[:, None] + tt * g1[:, None]
         inner = proj.project(inner, escale[we, 1:-1].ravel(), cap[rep], cap_normal, "wall edge nodes",
-                             lambda bad: _edge_blocks(topo, we[rep[bad]]))
+                             lambda bad: _edge_blocks(topo, we[rep[bad]]),
+                             directions=_normal_to(nrm.reshape(-1, 3), tangent.reshape(-1, 3)))
         curve[:, 1:-1] = inner.reshape(we.size, m, 3)
         epts[we] = curve
     points[lay.edge_base: lay.face_base] = epts[:, 1:-1].reshape(-1, 3)
@@ -144,7 +154,7 @@ class _Projector:
         self.topo = topo
         self.seconds = 0.0
 
-    def project(self, x, scale, cap, cap_normal, what, where) -> np.ndarray:
+    def project(self, x, scale, cap, cap_normal, what, where, directions=None) -> np.ndarray:
         """x (k, 3), scale (k,), cap (k,) cap index or -1 (rim: stay in that cap's plane).
         where: callable(bad mask) -> block ids, or an array of block ids per point."""
         t0 = time.perf_counter()
@@ -156,7 +166,10 @@ class _Projector:
             if sel.size == 0:
                 continue
             normals = cap_normal[cap[sel]] if in_plane else None
-            p = self.surface.project(x[sel], scale=scale[sel], plane_normal=normals, tol=self.tol)
+            if directions is not None and not in_plane:
+                p = directional_project(self.surface, x[sel], directions[sel], scale=scale[sel], tol=self.tol)
+            else:
+                p = self.surface.project(x[sel], scale=scale[sel], plane_normal=normals, tol=self.tol)
             pts = np.asarray(p.points, dtype=np.float64)
             out[sel] = pts
             good = np.asarray(p.converged, dtype=bool) & np.all(np.isfinite(pts), axis=1)
@@ -233,10 +246,33 @@ def _project_wall_faces(topo, lay, vscale, epts, tpar, points, proj, report) -> 
               + (1 - rr) * ss * c[:, 3])
         idx = (lay.face_base + fs[:, None] * m * m + np.arange(m * m)[None, :]).ravel()
         owner = np.repeat(topo.face_blocks[fs, 0], m * m)
+        normals = _patch_normals(points, lay, fs)
         points[idx] = proj.project(points[idx], sc.ravel(), np.full(idx.size, -1), np.zeros((0, 3)),
-                                   "wall face nodes", owner)
+                                   "wall face nodes", owner, directions=normals)
         report("projection", min(1.0, (w0 + fs.size) / wall.size))
     report("projection", 1.0)
+
+
+def _unit_normals(surface, x: np.ndarray) -> np.ndarray:
+    g = np.asarray(surface.gradient(x), dtype=np.float64)
+    return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+
+
+def _normal_to(v: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Component of v (k, 3) normal to t (k, 3)."""
+    tu = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+    return v - np.sum(v * tu, axis=1, keepdims=True) * tu
+
+
+def _patch_normals(points, lay, fs) -> np.ndarray | None:
+    """(len(fs) * m * m, 3) normals of the transfinite wall patches at their interior nodes (central
+    differences on the interior node grid); None when a face has a single interior node."""
+    m = lay.n_edge - 2
+    if m < 2:
+        return None
+    inner = points[lay.face_base + fs[:, None] * m * m + np.arange(m * m)[None, :]].reshape(-1, m, m, 3)
+    nrm = np.cross(np.gradient(inner, axis=2), np.gradient(inner, axis=1))
+    return nrm.reshape(-1, 3)
 
 
 def _block_axis_params(topo: Topology, tpar: np.ndarray, sel: np.ndarray) -> list[np.ndarray]:
