@@ -274,20 +274,26 @@ def _plane_dirs(e1: np.ndarray, e2: np.ndarray, angles: np.ndarray) -> np.ndarra
     return e1[:, None, :] * c[None, :, None] + e2[:, None, :] * s[None, :, None]
 
 
-def _wall_points(surface, centre, dirs, radius, normal):
+def _wall_points(surface, centre, dirs, radius, normal, on_cap=None):
     """Wall points along in-plane rays (k, a, 3) from centres (k, 3); falls back to a projection
-    within the section plane from the nominal circle where a ray misses or is far off."""
+    within the section plane from the nominal circle where a ray misses or is far off.
+    on_cap: (k, 3) inward unit normals of sections that lie on a cap of a closed surface (zero
+    rows elsewhere): their rays start just inside the vessel and their points are projected back
+    into the section plane."""
     k, a, _ = dirs.shape
+    r = np.repeat(radius, a)
+    nrm = np.repeat(normal, a, axis=0)
     o = np.repeat(centre, a, axis=0)
     d = dirs.reshape(-1, 3)
-    r = np.repeat(radius, a)
-    t, hit = _rays(surface, o, d, 2.5 * r)
+    inward = np.zeros((k * a, 3)) if on_cap is None else np.repeat(on_cap, a, axis=0)
+    cap = np.any(inward != 0, axis=1)
+    t, hit = _rays(surface, o + 0.02 * r[:, None] * inward, d, 2.5 * r)
     ok = hit & (t > 0.4 * r) & (t < 2.5 * r)
     pts = o + d * np.where(ok, t, r)[:, None]
-    if not ok.all():
-        bad = ~ok
-        proj = surface.project(pts[bad], scale=r[bad], plane_normal=np.repeat(normal, a, axis=0)[bad])
-        pts[bad] = proj.points
+    redo = ~ok | cap
+    if redo.any():
+        proj = surface.project(pts[redo], scale=r[redo], plane_normal=nrm[redo])
+        pts[redo] = proj.points
         if not np.all(proj.converged):
             raise MeshingError(f"{int((~proj.converged).sum())} cross-section wall point(s) could not be placed "
                                f"on the surface (near {np.round(proj.points[~proj.converged][0], 3).tolist()})")
@@ -295,8 +301,13 @@ def _wall_points(surface, centre, dirs, radius, normal):
 
 
 # ----------------------------------------------------------------------------- main
-def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = None) -> BlockStructure:
-    """Build the block structure of a (validated) skeleton tree fitted to an implicit surface."""
+def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = None,
+                 terminal_planes: dict | None = None) -> BlockStructure:
+    """Build the block structure of a (validated) skeleton tree fitted to an implicit surface.
+
+    terminal_planes: optional {terminal point id: (centre (3,), outward normal (3,))}: the cap
+    plane of that terminal (e.g. an open rim's plane); default: the plane through the terminal
+    point perpendicular to its end segment."""
     opt = options or BlockOptions()
     opt.check()
     sk = skeleton
@@ -348,6 +359,15 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     sec_pos = np.asarray(sec_pos)
     sec_nrm = np.asarray(sec_nrm)
     sec_rad = np.asarray(sec_rad)
+    on_cap = np.zeros((len(sec_pos), 3))  # inward unit normal of sections lying on a cap, else 0
+    for (b, end), sid in end_section.items():
+        pt = int(paths[b][0] if end == 0 else paths[b][-1])
+        if deg[pt] == 1 and terminal_planes and pt in terminal_planes:
+            c, n_out = (np.asarray(v, dtype=float) for v in terminal_planes[pt])
+            n_out = n_out / np.linalg.norm(n_out)
+            sec_pos[sid] = c
+            sec_nrm[sid] = n_out if end == 1 else -n_out
+            on_cap[sid] = -n_out
     ns = len(sec_pos)
 
     # --- required axes at junction ends: d projected into the section plane
@@ -365,7 +385,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     sec_e2 = np.cross(sec_nrm, sec_e1)
 
     # --- section vertices
-    walls = _wall_points(surface, sec_pos, _plane_dirs(sec_e1, sec_e2, T.WALL_ANGLES), sec_rad, sec_nrm)
+    walls = _wall_points(surface, sec_pos, _plane_dirs(sec_e1, sec_e2, T.WALL_ANGLES), sec_rad, sec_nrm, on_cap)
     sec_v = np.empty((ns, T.N_SECTION, 3))
     sec_v[:, 9:] = walls
     sec_v[:, T.inner_id(0, 0)] = sec_pos
@@ -414,7 +434,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
                 cap_sections.append((int(pt), end_section[(b, end)], end))
     cap_sections.sort()
     names = _cap_names(sk, [c[0] for c in cap_sections], opt.inlet)
-    cap_centre = np.array([sec_pos[s] for _, s, _ in cap_sections])
+    cap_centre = np.array([sec_pos[s] for _, s, _ in cap_sections]).reshape(-1, 3)
     cap_normal = np.array([sec_nrm[s] * (1.0 if end == 1 else -1.0) for _, s, end in cap_sections])
     cap_radius = np.array([sec_rad[s] for _, s, _ in cap_sections])
     vertex_cap = np.full(len(V), -1, dtype=np.int64)
