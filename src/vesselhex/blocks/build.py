@@ -43,8 +43,9 @@ class BlockOptions:
                  [1/clean_ratio, clean_ratio] x the radius (a single, round lumen).
     margin:      extra distance added beyond that clean position.
     min_gap:     smallest distance between consecutive sections.
-    merge:       bifurcations joined by a branch shorter than merge x (sum of their radii) are
-                 meshed as one junction of higher degree (0 disables merging).
+    merge:       bifurcations joined by a branch shorter than merge x (sum of their smallest branch
+                 radii, merge_by="branch", or of their own radii, "point") are meshed as one
+                 junction of higher degree: their openings overlap (0 disables merging).
     inlet:       skeleton point id of the inlet terminal (default: the terminal of largest radius,
                  or the one named "inlet" in the skeleton).
     """
@@ -53,8 +54,8 @@ class BlockOptions:
     clean_ratio: float = 1.3
     margin: float = 0.25
     min_gap: float = 0.35
-    merge: float = 1.0
-    merge_by: str = "point"
+    merge: float = 1.5
+    merge_by: str = "branch"
     inlet: int | None = None
 
     def check(self) -> None:

@@ -70,8 +70,8 @@ def aortic_arch(scale: float = 1.0) -> Skeleton:
         i = add((-Rc - 1.0, 0.0, z), 11.0)
         edges.append((prev, i))
         prev = i
-    # branches leave from arch points 3, 5, 7 (of 12), going up and slightly outwards
-    for k, r, tilt in ((3, 6.0, 12.0), (5, 4.0, 0.0), (7, 5.0, -14.0)):
+    # branches leave from arch points 2, 5, 8 (of 12, about 25 mm apart), up and slightly outwards
+    for k, r, tilt in ((2, 6.0, 14.0), (5, 4.0, 0.0), (8, 5.0, -16.0)):
         j = ids[k]
         base = pts[j]
         up = np.array([np.sin(np.radians(tilt)), 0.0, np.cos(np.radians(tilt))])
