@@ -27,7 +27,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/run_all.py
 
 docs: $(STAMP)
-	$(BIN)/vesselhex demo -o docs/demo --pictures-only
+	$(BIN)/python docs/make_docs.py
 
 clean:
 	rm -rf $(VENV) demo-output
