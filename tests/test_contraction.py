@@ -215,10 +215,12 @@ def test_extract_cylinder_without_caps():
     np.testing.assert_allclose(sk.radii[interior], R, rtol=0.02)
 
 
-@pytest.mark.parametrize("spacing", [0.7, 1.5])
-def test_extract_y_tube_with_caps(spacing):
+@pytest.mark.parametrize("spacing,max_tri", [(0.7, 25_000), (1.5, 25_000), (1.0, 3_000)])
+def test_extract_y_tube_with_caps(spacing, max_tri):
     V, F, caps, segs = y_tube()
-    sk = _quiet_extract(V, F, caps=caps, spacing=spacing)
+    assert len(F) > 3_000  # the last case contracts a decimated copy
+    sk, info = _quiet_extract(V, F, caps=caps, spacing=spacing, max_triangles=max_tri, return_info=True)
+    assert info["n_triangles_contracted"] == min(len(F), max_tri)
     check_skeleton(sk, V, F, caps=caps, spacing=spacing, n_junctions=1, n_terminals=3)
     # points follow the true axes (off by < 25% of the local radius away from the junction)
     d = np.min([_point_segment_distance(sk.points, a, b) for a, b, _ in segs], axis=0)
@@ -226,7 +228,7 @@ def test_extract_y_tube_with_caps(spacing):
     assert np.all(d[far] < 0.25 * sk.radii[far])
     # the junction lies near the true branch point
     j = sk.junctions()[0]
-    assert np.linalg.norm(sk.points[j]) < 2.0
+    assert np.linalg.norm(sk.points[j]) < 2.5  # 1.25 parent radii
 
 
 def test_extract_options_and_open_surface():

@@ -106,6 +106,25 @@ def wall_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, cap_faces: np.nda
     return np.sqrt(d2), s
 
 
+def _coarsened(V: np.ndarray, F: np.ndarray, max_triangles: int) -> tuple[np.ndarray, np.ndarray]:
+    """(V, F) decimated to max_triangles when larger; the input itself if decimation breaks it."""
+    if len(F) <= max_triangles:
+        return V, F
+    try:
+        U, G, _, _ = igl.decimate(V, np.asarray(F, dtype=np.int32), int(max_triangles))
+        U, G = merge_duplicate_vertices(U, G)
+        _check_closed(G)
+        if connected_components(_edge_graph(U, G)[1], directed=False)[0] != 1:
+            raise InputError("decimation split the surface")
+        if _signed_volume(U, G) * _signed_volume(V, F) <= 0:
+            raise InputError("decimation flipped the surface")
+    except (InputError, RuntimeError, ValueError):
+        warnings.warn("skeleton: could not decimate the surface; contracting it at full size",
+                      SkeletonWarning, stacklevel=3)
+        return V, F
+    return U, G
+
+
 # ----------------------------------------------------------------------------- connectivity
 def _cluster(Vc: np.ndarray, thick: np.ndarray, G: sp.csr_matrix, factor: float) -> np.ndarray:
     """(n,) cluster label of each vertex: greedy ball cover of the contracted points."""
@@ -278,6 +297,42 @@ def _densify(P: np.ndarray, R: np.ndarray, spacing: float, smooth_iter: int) -> 
     return (1 - f) * P[i] + f * P[i + 1]
 
 
+def _centre(dense: list[np.ndarray], r_branch: list[float], V: np.ndarray, F: np.ndarray,
+            cap_faces, n_iter: int) -> list[np.ndarray]:
+    """Move interior branch points towards the wall-distance maximum of their normal plane.
+
+    Each step moves a point by eta_k x (branch radius) x the in-plane part of the unit direction
+    away from its nearest wall point (towards it from outside); eta_k = 0.3 x 0.7^k damps the
+    overshoot (final offset on a circular section about 0.01 radius).
+    End points (shared junction / terminal nodes) stay.
+    """
+    sizes = [len(d) for d in dense]
+    P = np.concatenate(dense)
+    T = np.concatenate([np.gradient(d, axis=0) if len(d) > 1 else np.zeros_like(d) for d in dense])
+    T /= np.linalg.norm(T, axis=1)[:, None] + 1e-300
+    R = np.repeat(np.asarray(r_branch), sizes)
+    fixed = np.zeros(len(P), dtype=bool)
+    ends = np.cumsum(sizes)
+    fixed[ends - 1] = True
+    fixed[np.r_[0, ends[:-1]]] = True
+    wall = np.ones(len(F), dtype=bool)
+    if cap_faces is not None and len(cap_faces):
+        wall[np.asarray(cap_faces, dtype=np.int64)] = False
+    Fw = np.ascontiguousarray(F[wall])
+    free = np.flatnonzero(~fixed)
+    for k in range(n_iter):
+        q = P[free]
+        _, _, C = igl.point_mesh_squared_distance(q, V, Fw)
+        s, _, _, _ = igl.signed_distance(q, V, F)
+        u = (q - C) * np.where(s < 0, 1.0, -1.0)[:, None]
+        u /= np.linalg.norm(u, axis=1)[:, None] + 1e-300
+        t = T[free]
+        # in-plane part only, not renormalised: a nearest wall point ahead (a closed end) barely moves it
+        u -= np.sum(u * t, axis=1)[:, None] * t
+        P[free] = q + (0.3 * 0.7 ** k) * R[free, None] * u
+    return np.split(P, np.cumsum(sizes)[:-1])
+
+
 def _resample(P: np.ndarray, R: np.ndarray, spacing: float) -> np.ndarray:
     """Interior points (q, 3) of the dense polyline P (k, 3) resampled at spacing x radius R (k,).
 
@@ -305,6 +360,8 @@ def extract_skeleton(
     cluster_factor: float = 1.0,
     spur_factor: float = 1.0,
     smooth_iter: int = 3,
+    max_triangles: int = 25_000,
+    centre_iter: int = 8,
     contraction: dict | None = None,
     return_info: bool = False,
 ) -> Skeleton | tuple[Skeleton, dict]:
@@ -319,6 +376,10 @@ def extract_skeleton(
     cluster_factor: cluster ball radius / local thickness during connectivity building.
     spur_factor: terminal branches shorter than this x junction radius are removed.
     smooth_iter: smoothing passes on each branch before resampling.
+    centre_iter: damped distance-ascent steps that re-centre the branch points in their normal
+      planes (chords between nodes cut corners at junction crotches and sharp bends); 0 = off.
+    max_triangles: surfaces with more triangles are contracted and clustered on a copy decimated to
+      this many (igl.decimate, shortest-edge collapses); radii and checks use the full surface.
     contraction: keyword arguments for `contract`.
 
     Returns a `Skeleton` (points (k, 3), radii (k,) = distance to the wall, edges (e, 2) forming a
@@ -329,6 +390,8 @@ def extract_skeleton(
         raise OptionError(f"spacing must be > 0, got {spacing}")
     if not cluster_factor > 0 or not spur_factor >= 0:
         raise OptionError("cluster_factor must be > 0 and spur_factor >= 0")
+    if max_triangles < 100:
+        raise OptionError(f"max_triangles must be >= 100, got {max_triangles}")
     V_in = np.asarray(V, dtype=np.float64)
     F_in = np.asarray(F, dtype=np.int64)
     if V_in.ndim != 2 or V_in.shape[1] != 3 or F_in.ndim != 2 or F_in.shape[1] != 3 or len(F_in) < 4:
@@ -344,31 +407,35 @@ def extract_skeleton(
     _check_closed(F0)
     if _signed_volume(V0, F0) < 0:  # inward-oriented (e.g. some VMTK STLs): flip, ids unchanged
         F0 = F0[:, ::-1].copy()
-    edges, G = _edge_graph(V0, F0)
+    _, G = _edge_graph(V0, F0)
     n_comp, _ = connected_components(G, directed=False)
     if n_comp != 1:
         raise InputError(f"surface has {n_comp} connected components; expected one vessel surface")
 
+    # the topology and the node positions come from a coarser copy of a large surface (the
+    # contraction's cost grows faster than linearly); wall distances use the full surface
+    Vs, Fs = _coarsened(V0, F0, max_triangles)
+    edges, G = _edge_graph(Vs, Fs)
+
     # 1. contraction
-    Vc, cinfo = contract(V0, F0, **(contraction or {}))
-    thick = np.linalg.norm(V0 - Vc, axis=1)
+    Vc, cinfo = contract(Vs, Fs, **(contraction or {}))
+    thick = np.linalg.norm(Vs - Vc, axis=1)
     thick = np.maximum(thick, 1e-3 * np.median(thick))
 
     # 2. connectivity + 3. embedding refinement
     labels = _cluster(Vc, thick, G, cluster_factor)
-    vert_area = one_ring_areas(V0, F0) / 3.0
-    pos, cpos, tedges = _cluster_tree(labels, edges, Vc, V0, vert_area)
+    vert_area = one_ring_areas(Vs, Fs) / 3.0
+    pos, cpos, tedges = _cluster_tree(labels, edges, Vc, Vs, vert_area)
     k = len(pos)
     rad, _ = wall_distance(pos, V0, F0, cap_faces)
     adj = _adjacency(k, tedges)
-    # an end cluster (the dome of a closed end) has its surface centroid near the surface; its
-    # contracted centroid sits on the medial axis: keep whichever is deeper
-    ends = np.flatnonzero(np.bincount(tedges.ravel(), minlength=k) == 1)
-    if ends.size:
-        rc, sc = wall_distance(cpos[ends], V0, F0, cap_faces)
-        deeper = (rc > rad[ends]) & (sc < 0)
-        pos[ends[deeper]] = cpos[ends[deeper]]
-        rad[ends[deeper]] = rc[deeper]
+    # the surface centroid of an end cluster (the dome of a closed end) or of a junction cluster
+    # (pulled towards the crotch) can lie near the wall; the contracted centroid sits on the
+    # medial curve there: keep whichever is deeper
+    rc, sc = wall_distance(cpos, V0, F0, cap_faces)
+    deeper = (rc > rad) & (sc < 0)
+    pos[deeper] = cpos[deeper]
+    rad[deeper] = rc[deeper]
     alive = np.ones(k, dtype=bool)
 
     # 4a. end nodes lying (almost) on the surface: a single vertex or a flat end disk
@@ -415,6 +482,9 @@ def extract_skeleton(
     n_pts = len(end_nodes)
     out_edges = []
     dense = [_densify(pos[path], rad[path], spacing, smooth_iter) for path in branches]
+    if centre_iter > 0:
+        dense = _centre(dense, [float(np.median(rad[path])) for path in branches],
+                        V0, F0, cap_faces, centre_iter)
     dense_r, _ = wall_distance(np.concatenate(dense), V0, F0, cap_faces)
     dense_r = np.split(dense_r, np.cumsum([len(d) for d in dense])[:-1])
     is_cap = set(cap_nodes)
@@ -449,7 +519,7 @@ def extract_skeleton(
     skel = Skeleton(points=points, radii=radii, edges=out_edges, names=names)
     if return_info:
         info = {"contraction": cinfo, "n_clusters": k, "n_spurs_pruned": n_spurs,
-                "contracted": Vc, "labels": labels}
+                "contracted": Vc, "labels": labels, "n_triangles_contracted": len(Fs)}
         return skel, info
     return skel
 
