@@ -1,9 +1,17 @@
-"""Signed distance to a triangle surface (libigl), behind the ImplicitSurface protocol.
+"""Signed distance to a triangle surface, behind the ImplicitSurface protocol.
 
-Sign: pseudonormal test for a watertight, outward-oriented surface; otherwise the
-winding-number sign with the distance taken from the exact closest point (libigl's
-winding-number modes return only an approximate magnitude, REFERENCE.md section 6).
+The AABB tree is built once (igl.AABB) and reused by every query: libigl's `signed_distance`
+rebuilds its tree per call, which dominated ray casting and projection.
+Sign: the angle-weighted pseudonormal test (Baerentzen & Aanaes 2005) at the exact closest point
+for a watertight, outward-oriented surface: face normal in a face's interior, the sum of the two
+face normals on an edge, the angle-weighted vertex normal at a vertex. Otherwise (open surfaces)
+the fast winding number of the face-centroid point cloud (octree expansion precomputed once),
+with the distance taken from the exact closest point.
 value < 0 inside. Queries are processed in chunks of `chunk` points to bound memory.
+
+wall_only: the distance (and every closest point and unconstrained projection) is to the wall
+faces only, the sign still from the closed surface; the zero set is then the wall, not the caps,
+so wall nodes near a rim never snap onto a cap triangle. The value jumps across the cap planes.
 """
 from __future__ import annotations
 
@@ -13,13 +21,17 @@ import numpy as np
 from vesselhex.implicit.base import Projection
 from vesselhex.surface.clean import edge_table
 
+_BARY_EPS = 1e-9  # barycentric coordinate below which the closest point is on an edge / vertex
+
 
 class SignedDistanceSurface:
     """Exact signed distance to the triangles (V (n, 3), F (m, 3)), in the surface's units.
 
-    wall_faces: optional (k,) ids of the faces a plane-constrained projection may land on
-        (e.g. PreparedSurface.wall_faces, so cap-rim nodes land on the rim, not inside a cap
-        that lies in the very plane they are constrained to). Default: all faces.
+    wall_faces: optional (k,) ids of the wall faces (e.g. PreparedSurface.wall_faces). A
+        plane-constrained projection always lands on them (cap-rim nodes land on the rim, not
+        inside a cap that lies in the very plane they are constrained to). Default: all faces.
+    wall_only: also measure the distance (value, gradient, closest, unconstrained projection) to
+        the wall faces only; the sign stays that of the closed surface (see module docstring).
     """
 
     def __init__(
@@ -28,31 +40,58 @@ class SignedDistanceSurface:
         F: np.ndarray,
         wall_faces: np.ndarray | None = None,
         chunk: int = 1_000_000,
+        wall_only: bool = False,
     ) -> None:
         self.V = np.ascontiguousarray(V, dtype=np.float64)
         self.F = np.ascontiguousarray(F, dtype=np.int64)
         self.chunk = int(chunk)
-        _, _, count = edge_table(self.F)
+        _, he2e, count = edge_table(self.F)
         self.watertight = bool(np.all(count == 2))
         n = np.cross(self.V[self.F[:, 1]] - self.V[self.F[:, 0]], self.V[self.F[:, 2]] - self.V[self.F[:, 0]])
-        self.face_normals = n / np.maximum(np.linalg.norm(n, axis=1), 1e-300)[:, None]
+        area2 = np.linalg.norm(n, axis=1)
+        self.face_normals = n / np.maximum(area2, 1e-300)[:, None]
         self.diagonal = float(np.linalg.norm(self.V.max(0) - self.V.min(0)))
         self._tree = igl.AABB()
         self._tree.init(self.V, self.F)
+        if self.watertight:
+            self._setup_pseudonormals(he2e)
+        else:
+            self._setup_winding(area2)
         if wall_faces is None:
+            self._wall_ids = None
             self._wallF = self.F
             self._wall_tree = self._tree
-            self._wall_ids = None
+            self.wall_only = False
         else:
             self._wall_ids = np.asarray(wall_faces, dtype=np.int64)
             self._wallF = np.ascontiguousarray(self.F[self._wall_ids])
             self._wall_tree = igl.AABB()
             self._wall_tree.init(self.V, self._wallF)
+            self.wall_only = bool(wall_only)
+        self._is_wall = np.zeros(len(self.F), dtype=bool)
+        self._is_wall[self._wall_ids if self._wall_ids is not None else slice(None)] = True
 
     @classmethod
-    def from_prepared(cls, surf, **kw) -> "SignedDistanceSurface":
-        """From a surface.PreparedSurface; plane-constrained projections avoid its cap faces."""
-        return cls(surf.V, surf.F, wall_faces=surf.wall_faces if surf.caps else None, **kw)
+    def from_prepared(cls, surf, wall_only: bool = True, **kw) -> "SignedDistanceSurface":
+        """From a surface.PreparedSurface: projections (and by default the distance) avoid its caps."""
+        return cls(surf.V, surf.F, wall_faces=surf.wall_faces if surf.caps else None, wall_only=wall_only, **kw)
+
+    # -- set-up ------------------------------------------------------------------------------
+    def _setup_pseudonormals(self, he2e: np.ndarray) -> None:
+        m = len(self.F)
+        self._vn = igl.per_vertex_normals(self.V, self.F, igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_ANGLE)
+        en = np.zeros((int(he2e.max()) + 1, 3))
+        np.add.at(en, he2e, np.repeat(self.face_normals, 3, axis=0))
+        self._en = en
+        # half-edge (f, i) runs F[f, i] -> F[f, i+1]: the edge opposite corner k is half-edge (k+1) % 3
+        self._opp_edge = he2e.reshape(m, 3)[:, [1, 2, 0]]
+
+    def _setup_winding(self, area2: np.ndarray) -> None:
+        P = self.V[self.F].mean(axis=1)
+        self._wn = (P, self.face_normals.copy(), 0.5 * area2)
+        point_indices, CH, _, _ = igl.octree(P)
+        CM, R, EC = igl.fast_winding_number_precompute(P, self._wn[1], self._wn[2], point_indices, CH, 2)
+        self._wn_tree = (point_indices, CH, CM, R, EC)
 
     # -- queries ------------------------------------------------------------------------------
     def _chunks(self, x: np.ndarray):
@@ -60,26 +99,51 @@ class SignedDistanceSurface:
         for s in range(0, len(x), self.chunk):
             yield s, x[s : s + self.chunk]
 
+    def _sign(self, x: np.ndarray, I: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """(n,) +1 outside / -1 inside for points x with closest point C on face I (of all faces)."""
+        if not self.watertight:
+            P, N, A = self._wn
+            w = igl.fast_winding_number(P, N, A, *self._wn_tree, x, 2.0)
+            return np.where(w > 0.5, -1.0, 1.0)
+        T = self.V[self.F[I]]  # (n, 3, 3)
+        e0, e1, d = T[:, 1] - T[:, 0], T[:, 2] - T[:, 0], C - T[:, 0]
+        d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
+        d20, d21 = (d * e0).sum(1), (d * e1).sum(1)
+        den = np.maximum(d00 * d11 - d01 * d01, 1e-300)
+        b1 = (d11 * d20 - d01 * d21) / den
+        b2 = (d00 * d21 - d01 * d20) / den
+        B = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+        small = B <= _BARY_EPS
+        ns = small.sum(1)
+        N = self.face_normals[I].copy()
+        on_edge = ns == 1
+        if on_edge.any():
+            k = np.argmax(small[on_edge], axis=1)
+            N[on_edge] = self._en[self._opp_edge[I[on_edge], k]]
+        at_vertex = ns >= 2
+        if at_vertex.any():
+            k = np.argmax(B[at_vertex], axis=1)
+            N[at_vertex] = self._vn[self.F[I[at_vertex], k]]
+        return np.where(np.einsum("ij,ij->i", x - C, N) < 0, -1.0, 1.0)
+
     def _query(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Signed distance (n,), closest face (n,), closest point (n, 3)."""
+        """Signed distance (n,), closest face (n,, global id), closest point (n, 3) on the distance surface."""
         x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
         S = np.empty(len(x))
         I = np.empty(len(x), dtype=np.int64)
         C = np.empty((len(x), 3))
-        mode = (
-            igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL
-            if self.watertight
-            else igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER
-        )
         for s, xc in self._chunks(x):
-            sd, i, c, _ = igl.signed_distance(xc, self.V, self.F, sign_type=mode)
+            d2, i, c = self._tree.squared_distance(self.V, self.F, xc)
+            sgn = self._sign(xc, i, c)
+            if self.wall_only:
+                off = np.flatnonzero(~self._is_wall[i])
+                if off.size:
+                    d2w, iw, cw = self._wall_tree.squared_distance(self.V, self._wallF, xc[off])
+                    d2[off], i[off], c[off] = d2w, self._wall_ids[iw], cw
             e = s + len(xc)
+            S[s:e] = sgn * np.sqrt(d2)
             I[s:e] = i
             C[s:e] = c
-            if self.watertight:
-                S[s:e] = sd
-            else:
-                S[s:e] = np.where(sd < 0, -1.0, 1.0) * np.linalg.norm(xc - c, axis=1)
         return S, I, C
 
     def value(self, x: np.ndarray) -> np.ndarray:
@@ -87,8 +151,10 @@ class SignedDistanceSurface:
         return self._query(x)[0]
 
     def closest(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(n, 3) -> closest surface points (n, 3), their face ids (n,)."""
+        """(n, 3) -> closest points (n, 3) on the distance surface (the wall if wall_only), face ids (n,)."""
         x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        if self.wall_only:
+            return self._closest_wall(x)
         return self._closest(x, self._tree, self.F)
 
     def _closest(self, x, tree, F) -> tuple[np.ndarray, np.ndarray]:
@@ -100,10 +166,11 @@ class SignedDistanceSurface:
             I[s : s + len(xc)] = i
         return C, I
 
-    def gradient(self, x: np.ndarray) -> np.ndarray:
-        """(n, 3) -> (n, 3) unit gradient sign(d) (x - closest) / |d|; the face normal where d ~ 0."""
-        x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
-        S, I, C = self._query(x)
+    def _closest_wall(self, x) -> tuple[np.ndarray, np.ndarray]:
+        C, I = self._closest(x, self._wall_tree, self._wallF)
+        return C, (I if self._wall_ids is None else self._wall_ids[I])
+
+    def _gradient_from(self, x, S, I, C) -> np.ndarray:
         d = x - C
         L = np.linalg.norm(d, axis=1)
         small = L <= 1e-12 * max(self.diagonal, 1e-300)
@@ -111,6 +178,17 @@ class SignedDistanceSurface:
         # (x - c)/|x - c| points away from the surface; outside that is the gradient, inside it is -grad
         g[~small] *= np.where(S[~small] < 0, -1.0, 1.0)[:, None]
         return g
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        """(n, 3) -> (n, 3) unit gradient sign(d) (x - closest) / |d|; the face normal where d ~ 0."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        return self._gradient_from(x, *self._query(x))
+
+    def value_and_gradient(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Both from one closest-point query: ((n,), (n, 3))."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        S, I, C = self._query(x)
+        return S, self._gradient_from(x, S, I, C)
 
     def project(
         self,
@@ -122,7 +200,8 @@ class SignedDistanceSurface:
     ) -> Projection:
         """Closest-point projection of (n, 3) points onto the surface.
 
-        Without plane_normal: one exact query (residual 0, all converged).
+        Without plane_normal: one exact query (residual 0, all converged), onto the wall faces
+        if wall_only, else onto all faces.
         With plane_normal (n, 3): alternate closest point on the wall faces and orthogonal
         projection back into the plane through each start point, until the point moves less
         than tol * scale; the result lies exactly in the plane and within the residual of the surface.
