@@ -1,0 +1,180 @@
+"""Surface input path: triangulated vessel surface in, hexahedral mesh out.
+
+    read + repair + cap (surface.prepare_surface) -> skeleton (mesh contraction, or a given file)
+    -> caps matched to skeleton terminals -> signed distance to the wall -> block structure with
+    every terminal section in its cap plane -> high-order mesh -> quality report.
+
+Every tolerance downstream is relative to the local vessel radius (skeleton radii, cap radii),
+so the same surface in metres or millimetres gives the same mesh up to that scale.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from vesselhex.blocks.build import BlockOptions, build_blocks
+from vesselhex.errors import InputError, OptionError
+from vesselhex.skeleton.graph import Skeleton
+
+# a cap and its terminal must be this close (in cap radii) to be matched
+MAX_CAP_TERMINAL_DISTANCE = 2.0
+
+
+def prepare(path: str | Path, scale: float = 1.0):
+    """prepare_surface with a clear InputError for a surface that is not one vessel tree end-capped."""
+    from vesselhex.surface import prepare_surface
+
+    return prepare_surface(Path(path), scale=scale)
+
+
+def extract(ps, spacing: float = 1.0) -> Skeleton:
+    """Skeleton by mesh contraction of a PreparedSurface; terminals at its caps (names cap_<i>)."""
+    from vesselhex.skeleton.extract import extract_skeleton
+
+    return extract_skeleton(ps.V, ps.F, caps=ps.caps or None, spacing=spacing)
+
+
+def match_caps(skeleton: Skeleton, caps: list) -> dict[int, int]:
+    """{cap index: terminal point id}: one terminal per cap, by least total distance / cap radius.
+
+    Raises InputError when the numbers differ or a cap has no terminal near it.
+    """
+    terms = skeleton.terminals()
+    if len(terms) != len(caps):
+        raise InputError(f"the surface has {len(caps)} open end(s) but the skeleton has {len(terms)} "
+                         "terminal(s); they must correspond one to one")
+    if not caps:
+        return {}
+    C = np.array([c.centre for c in caps], dtype=float)
+    r = np.array([float(c.radius) for c in caps])
+    cost = np.linalg.norm(C[:, None, :] - skeleton.points[terms][None, :, :], axis=2) / r[:, None]
+    rows, cols = linear_sum_assignment(cost)
+    far = cost[rows, cols] > MAX_CAP_TERMINAL_DISTANCE
+    if far.any():
+        i = int(rows[np.argmax(far)])
+        raise InputError(f"open end {i} (centre {np.round(C[i], 4).tolist()}, radius {r[i]:.4g}) has no "
+                         f"skeleton terminal within {MAX_CAP_TERMINAL_DISTANCE:g} of its radii")
+    return {int(i): int(terms[j]) for i, j in zip(rows, cols)}
+
+
+def _with_inlet(skeleton: Skeleton, caps: list, cap_term: dict[int, int], options: BlockOptions) -> Skeleton:
+    """Name the largest cap's terminal 'inlet' unless the skeleton or the options name one."""
+    named_inlet = any(v == "inlet" for v in skeleton.names.values())
+    names = {k: v for k, v in skeleton.names.items() if not str(v).startswith("cap_")}
+    if options.inlet is None and not named_inlet and caps:
+        big = max(range(len(caps)), key=lambda i: (caps[i].radius, -i))
+        names[cap_term[big]] = "inlet"
+    return Skeleton(points=skeleton.points, radii=skeleton.radii, edges=skeleton.edges, names=names)
+
+
+def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_options: BlockOptions | None = None,
+                      scale: float = 1.0, skeleton_path: str | Path | None = None, progress=None):
+    """Mesh a triangulated vessel surface file (.stl, .obj, .ply, .vtp, .vtk).
+
+    scale multiplies the surface (and a given skeleton) coordinates. skeleton_path: use this
+    skeleton (same units as the surface file) instead of extracting one. Returns a
+    pipeline.Result with triangles = (V, F) of the capped surface, caps, and timings for the
+    stages read, skeleton, sdf, blocks, mesh, quality (seconds).
+    """
+    from vesselhex.implicit.sdf import SignedDistanceSurface
+    from vesselhex.mesh.generate import generate_mesh
+    from vesselhex.pipeline import Result, Timer, check_order
+    from vesselhex.quality import quality_report
+
+    check_order(order, n_el)
+    if not (np.isfinite(scale) and scale > 0):
+        raise OptionError(f"--scale must be a positive number, got {scale}")
+    opt = dataclasses.replace(block_options) if block_options is not None else BlockOptions()
+    timer = Timer()
+    with timer("read"):
+        ps = prepare(path, scale)
+    with timer("skeleton"):
+        if skeleton_path is not None:
+            from vesselhex.skeleton.readers import read_skeleton
+
+            sk = read_skeleton(skeleton_path)
+            if scale != 1.0:
+                sk = Skeleton(points=sk.points * scale, radii=sk.radii * scale, edges=sk.edges, names=sk.names)
+        else:
+            sk = extract(ps)
+        cap_term = match_caps(sk, ps.caps)
+        sk = _with_inlet(sk, ps.caps, cap_term, opt)
+    with timer("sdf"):
+        sdf = SignedDistanceSurface.from_prepared(ps)
+    planes = {t: (np.asarray(ps.caps[c].centre, float), np.asarray(ps.caps[c].normal, float))
+              for c, t in cap_term.items()}
+    with timer("blocks"):
+        blocks = build_blocks(sk, sdf, opt, terminal_planes=planes or None)
+    with timer("mesh"):
+        mesh = generate_mesh(blocks, sdf, order=order, n_el=n_el, progress=progress)
+    with timer("quality"):
+        report = quality_report(mesh)
+    return Result(skeleton=sk, surface=sdf, blocks=blocks, mesh=mesh, report=report, timings=timer.t,
+                  caps=ps.caps, triangles=(ps.V, ps.F))
+
+
+# ----------------------------------------------------------------------------- skeleton command
+def write_skeleton_vtp(path: str | Path, sk: Skeleton) -> None:
+    """Skeleton as VTK polydata lines (one line per segment) with a MaximumInscribedSphereRadius
+    point array (as VMTK centrelines, so `read_skeleton` reads it back), written atomically."""
+    import vtk
+    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
+
+    from vesselhex.io.atomic import atomic_path
+
+    pts = vtk.vtkPoints()
+    pts.SetData(numpy_to_vtk(np.ascontiguousarray(sk.points, dtype=np.float64), deep=True))
+    e = np.asarray(sk.edges, dtype=np.int64)
+    conn = np.column_stack([np.full(len(e), 2, dtype=np.int64), e]).ravel()
+    lines = vtk.vtkCellArray()
+    lines.SetCells(len(e), numpy_to_vtkIdTypeArray(conn, deep=True))
+    pd = vtk.vtkPolyData()
+    pd.SetPoints(pts)
+    pd.SetLines(lines)
+    rad = numpy_to_vtk(np.ascontiguousarray(sk.radii, dtype=np.float64), deep=True)
+    rad.SetName("MaximumInscribedSphereRadius")
+    pd.GetPointData().AddArray(rad)
+    with atomic_path(path) as tmp:
+        w = vtk.vtkXMLPolyDataWriter()
+        w.SetFileName(str(tmp))
+        w.SetInputData(pd)
+        w.SetDataModeToAscii()
+        if not w.Write():
+            raise OSError(f"{path}: VTK could not write the file")
+
+
+def skeleton_command(args, con) -> int:
+    """`vesselhex skeleton SURFACE -o SKELETON.json [--spacing S] [--scale S]`: writes the
+    skeleton JSON and a .vtp polyline beside it (same name, .vtp)."""
+    from vesselhex.pipeline import Timer
+    from vesselhex.skeleton.readers import write_skeleton_json
+
+    out = Path(args.output)
+    if out.suffix.lower() != ".json":
+        raise OptionError(f"{out}: the skeleton output must end in .json (a .vtp is written beside it)")
+    if not (np.isfinite(args.scale) and args.scale > 0):
+        raise OptionError(f"--scale must be a positive number, got {args.scale}")
+    if not args.spacing > 0:
+        raise OptionError(f"--spacing must be > 0, got {args.spacing}")
+    src = Path(args.input)
+    if not src.exists():
+        raise InputError(f"{src}: no such file")
+    timer = Timer()
+    with timer("read"):
+        ps = prepare(src, args.scale)
+    with timer("skeleton"):
+        sk = extract(ps, spacing=args.spacing)
+        cap_term = match_caps(sk, ps.caps)
+        sk = _with_inlet(sk, ps.caps, cap_term, BlockOptions())
+    vtp = out.with_suffix(".vtp")
+    write_skeleton_vtp(vtp, sk)
+    write_skeleton_json(out, sk)
+    con.say(f"skeleton  {sk.n_points} points, {len(sk.edges)} segments, {len(sk.terminals())} terminals, "
+            f"{len(sk.junctions())} junctions; radius {sk.radii.min():.4g} to {sk.radii.max():.4g}")
+    con.say("time      " + "  ".join(f"{k} {v:.2f}s" for k, v in timer.t.items()))
+    con.say(f"wrote     {out}")
+    con.say(f"wrote     {vtp}")
+    return 0
