@@ -33,13 +33,15 @@ def worker(source: str, order: int, n_el: int, out_dir: Path) -> dict:
     import warnings
 
     t: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     rss: dict[str, float] = {}
     t_start = time.perf_counter()
 
     def stage(name, fn):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         t[name] = time.perf_counter() - t0
+        cpu[name] = time.process_time() - c0
         rss[name] = peak_mb()
         return out
 
@@ -68,8 +70,8 @@ def worker(source: str, order: int, n_el: int, out_dir: Path) -> dict:
     stage("write_vtu", lambda: write_vtu(vtu, mesh, {"scaled_jacobian": scaled_jacobian(mesh),
                                                      "block_id": mesh.cell_block}))
     return {"order": order, "n_el": n_el, "blocks": blocks.n_blocks, "cells": mesh.n_cells,
-            "nodes": mesh.n_points, "times": t, "rss_mb": rss, "import_s": t_import,
-            "total_s": sum(t.values()), "peak_mb": peak_mb(),
+            "nodes": mesh.n_points, "times": t, "cpu": cpu, "rss_mb": rss, "import_s": t_import,
+            "total_s": sum(t.values()), "cpu_s": sum(cpu.values()), "peak_mb": peak_mb(),
             "msh_mb": msh.stat().st_size / 2**20, "vtu_mb": vtu.stat().st_size / 2**20,
             "sj_min": report["scaled_jacobian"]["min"], "sj_median": report["scaled_jacobian"]["median"],
             "n_invalid": report["scaled_jacobian"]["n_invalid"]}
@@ -90,24 +92,26 @@ def run_config(source: str, order: int, n_el: int, out_dir: Path) -> dict:
 
 def print_table(results: list[dict], label: str) -> None:
     print(f"vesselhex pipeline benchmark: {label}")
-    print(f"  (each configuration in a fresh process; {os.cpu_count()} CPUs; times in s, memory = peak RSS MB)")
-    head = f"{'stage':<12}" + "".join(f"{'p=%d n_el=%d' % (r['order'], r['n_el']):>22}" for r in results)
+    load = " ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(f"  (each configuration in a fresh process; {os.cpu_count()} CPUs, load average {load}; "
+          "wall s / CPU s / peak RSS MB so far)")
+    head = f"{'stage':<12}" + "".join(f"{'p=%d n_el=%d' % (r['order'], r['n_el']):>30}" for r in results)
     print(head)
     print("-" * len(head))
     for s in STAGES:
         row = f"{s:<12}"
         for r in results:
-            row += f"{'-':>22}" if "error" in r else f"{r['times'][s]:>10.2f} s {r['rss_mb'][s]:>7.0f} MB"
+            row += (f"{'-':>30}" if "error" in r or s not in r["times"] else
+                    f"{r['times'][s]:>10.2f} s {r['cpu'][s]:>6.2f} s {r['rss_mb'][s]:>7.0f} MB")
         print(row)
     print("-" * len(head))
-    for key, fmt in (("total_s", "{:>10.2f} s {peak:>7.0f} MB"), ("process_s", "{:>10.2f} s")):
-        row = f"{'total' if key == 'total_s' else 'process':<12}"
-        for r in results:
-            if "error" in r:
-                row += f"{('%.1f s' % r['process_s']) if key == 'process_s' else 'FAILED':>22}"
-            else:
-                row += f"{fmt.format(r[key], peak=r['peak_mb']):>22}"
-        print(row)
+    row, row2 = f"{'total':<12}", f"{'process':<12}"
+    for r in results:
+        row += (f"{'FAILED':>30}" if "error" in r else
+                f"{r['total_s']:>10.2f} s {r['cpu_s']:>6.2f} s {r['peak_mb']:>7.0f} MB")
+        row2 += f"{r['process_s']:>10.2f} s{'':18}"
+    print(row)
+    print(row2)
     for r in results:
         tag = f"p={r['order']} n_el={r['n_el']}"
         if "error" in r:
