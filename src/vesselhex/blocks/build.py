@@ -696,7 +696,7 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
                 v = x - X
                 return np.array([v @ b0, v @ b1])
 
-            ok = foot[0] + foot[1] <= kappa * sector
+            ok = foot[0] + foot[1] <= kappa * sector if kappa > 0 else True
             if ok and hw[p_i]:
                 W = X + tw[p_i] * np.asarray(md[p_i])
                 qi = [pr(X), pr(secs[0][0]), pr(apex[2 * p_i]), pr(W)]
