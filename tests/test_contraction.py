@@ -120,7 +120,7 @@ def _point_segment_distance(P, a, b):
     return np.linalg.norm(P - a - t[:, None] * e, axis=1)
 
 
-def check_skeleton(sk, V, F, caps=None, spacing=1.0, n_junctions=None, n_terminals=None):
+def check_skeleton(sk, V, F, caps=None, spacing=1.0, n_junctions=None, n_terminals=None, winding=False):
     """Assert the properties vessel meshing needs; returns the VTK signed distance of the points."""
     n = sk.n_points
     deg = sk.degree()
@@ -146,7 +146,13 @@ def check_skeleton(sk, V, F, caps=None, spacing=1.0, n_junctions=None, n_termina
         cap_ids = np.asarray(cap_ids)
     inner = np.setdiff1d(np.arange(n), cap_ids)
     sd = _vtk_distance(V, F, sk.points[inner])
-    assert np.all(sd < 0), f"{np.sum(sd >= 0)} skeleton points outside the surface"
+    if winding:  # self-intersecting surface: the nearest face's side is no inside test there
+        import igl
+
+        inside = igl.winding_number(V, F, sk.points[inner]) > 0.5
+    else:
+        inside = sd < 0
+    assert np.all(inside), f"{np.sum(~inside)} skeleton points outside the surface"
     # radius = distance to the wall (cap triangles excluded)
     if caps:
         wall = np.ones(len(F), dtype=bool)
@@ -267,6 +273,8 @@ def _prepared(name):
 # coronary phantom: 7 open ends (1 inlet, 6 outlets). Rendered off-screen (pyvista) from two
 # sides, the surface shows 5 side branches leaving the tree, all simple bifurcations; the capped
 # surface is genus 0 (checked below), so a tree with 7 ends and only bifurcations has 7 - 2 = 5.
+# Its branches are tubes pushed into their parents (internal walls at the joins, seen in close-up
+# renders): near them the nearest face's side is not an inside test, the winding number is.
 @pytest.mark.parametrize("name,n_j,n_t", [("abdominal-aorta-open.stl", 1, 3),
                                           ("carotid-bifurcation-metres.stl", 1, 3),
                                           ("coronary-phantom.stl", 5, 7),
@@ -277,5 +285,6 @@ def test_prepared_surfaces_with_caps(name, n_j, n_t):
     assert len(ps.V) - len(e) + len(ps.F) == 2, "capped surface must be genus 0"
     assert len(ps.caps) == n_t
     sk = _quiet_extract(ps.V, ps.F, caps=ps.caps)
-    check_skeleton(sk, ps.V, ps.F, caps=ps.caps, n_junctions=n_j, n_terminals=n_t)
+    check_skeleton(sk, ps.V, ps.F, caps=ps.caps, n_junctions=n_j, n_terminals=n_t,
+                   winding=name.startswith("coronary"))
     assert set(sk.names.values()) == {f"cap_{i}" for i in range(n_t)}

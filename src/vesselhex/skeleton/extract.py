@@ -106,13 +106,15 @@ def wall_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, cap_faces: np.nda
     return np.sqrt(d2), s
 
 
-def _coarsened(V: np.ndarray, F: np.ndarray, max_triangles: int) -> tuple[np.ndarray, np.ndarray]:
-    """(V, F) decimated to max_triangles when larger; the input itself if decimation breaks it."""
+def _coarsened(V: np.ndarray, F: np.ndarray, max_triangles: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(V, F) decimated to max_triangles when larger (the input itself if decimation breaks it),
+    and (m',) the input face each output face descends from."""
     if len(F) <= max_triangles:
-        return V, F
+        return V, F, np.arange(len(F))
     try:
-        U, G, _, _ = igl.decimate(V, np.asarray(F, dtype=np.int32), int(max_triangles))
-        U, G = merge_duplicate_vertices(U, G)
+        U, G, J, _ = igl.decimate(V, np.asarray(F, dtype=np.int32), int(max_triangles))
+        U, G = np.ascontiguousarray(U), np.ascontiguousarray(G, dtype=np.int64)
         _check_closed(G)
         if connected_components(_edge_graph(U, G)[1], directed=False)[0] != 1:
             raise InputError("decimation split the surface")
@@ -121,8 +123,8 @@ def _coarsened(V: np.ndarray, F: np.ndarray, max_triangles: int) -> tuple[np.nda
     except (InputError, RuntimeError, ValueError):
         warnings.warn("skeleton: could not decimate the surface; contracting it at full size",
                       SkeletonWarning, stacklevel=3)
-        return V, F
-    return U, G
+        return V, F, np.arange(len(F))
+    return U, G, np.asarray(J, dtype=np.int64)
 
 
 # ----------------------------------------------------------------------------- connectivity
@@ -282,7 +284,7 @@ def _branches(adj: list[set], alive: np.ndarray) -> list[list[int]]:
 
 # ----------------------------------------------------------------------------- resampling
 def _densify(P: np.ndarray, R: np.ndarray, spacing: float, smooth_iter: int) -> np.ndarray:
-    """Smooth the interior of polyline P (k, 3) and subdivide it finely (steps ~0.2 x spacing x R)."""
+    """Smooth the interior of polyline P (k, 3) and subdivide it finely (steps ~0.25 x spacing x R)."""
     P = P.copy()
     for _ in range(smooth_iter):
         if len(P) < 3:
@@ -290,7 +292,7 @@ def _densify(P: np.ndarray, R: np.ndarray, spacing: float, smooth_iter: int) -> 
         P[1:-1] = 0.25 * P[:-2] + 0.5 * P[1:-1] + 0.25 * P[2:]
     seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
     Rm = np.maximum(np.minimum(R[1:], R[:-1]), 1e-300)
-    m = np.maximum(1, np.ceil(seg / (0.2 * spacing * Rm))).astype(np.int64)
+    m = np.maximum(1, np.ceil(seg / (0.25 * spacing * Rm))).astype(np.int64)
     t = np.concatenate([np.arange(mi) / mi + i for i, mi in enumerate(m)] + [[len(P) - 1.0]])
     i = np.minimum(t.astype(np.int64), len(P) - 2)
     f = (t - i)[:, None]
@@ -414,7 +416,8 @@ def extract_skeleton(
 
     # the topology and the node positions come from a coarser copy of a large surface (the
     # contraction's cost grows faster than linearly); wall distances use the full surface
-    Vs, Fs = _coarsened(V0, F0, max_triangles)
+    Vs, Fs, birth = _coarsened(V0, F0, max_triangles)
+    cap_faces_s = None if cap_faces is None else np.flatnonzero(np.isin(birth, cap_faces))
     edges, G = _edge_graph(Vs, Fs)
 
     # 1. contraction
@@ -483,8 +486,9 @@ def extract_skeleton(
     out_edges = []
     dense = [_densify(pos[path], rad[path], spacing, smooth_iter) for path in branches]
     if centre_iter > 0:
+        # on the contracted (coarse) copy: one search tree per step on <= max_triangles faces
         dense = _centre(dense, [float(np.median(rad[path])) for path in branches],
-                        V0, F0, cap_faces, centre_iter)
+                        Vs, Fs, cap_faces_s, centre_iter)
     dense_r, _ = wall_distance(np.concatenate(dense), V0, F0, cap_faces)
     dense_r = np.split(dense_r, np.cumsum([len(d) for d in dense])[:-1])
     is_cap = set(cap_nodes)
