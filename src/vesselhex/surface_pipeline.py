@@ -128,9 +128,9 @@ def write_skeleton_vtp(path: str | Path, sk: Skeleton) -> None:
     pts = vtk.vtkPoints()
     pts.SetData(numpy_to_vtk(np.ascontiguousarray(sk.points, dtype=np.float64), deep=True))
     e = np.asarray(sk.edges, dtype=np.int64)
-    conn = np.column_stack([np.full(len(e), 2, dtype=np.int64), e]).ravel()
     lines = vtk.vtkCellArray()
-    lines.SetCells(len(e), numpy_to_vtkIdTypeArray(conn, deep=True))
+    lines.SetData(numpy_to_vtkIdTypeArray(np.arange(0, 2 * len(e) + 1, 2, dtype=np.int64), deep=True),
+                  numpy_to_vtkIdTypeArray(np.ascontiguousarray(e.ravel()), deep=True))
     pd = vtk.vtkPolyData()
     pd.SetPoints(pts)
     pd.SetLines(lines)

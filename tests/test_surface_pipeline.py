@@ -1,0 +1,267 @@
+"""Surface input end to end on real vessels (../shared/data/surfaces), against outside oracles:
+gmsh (minDetJac, Gauss volume), libigl point/mesh distances, the capped input surface.
+
+Each surface is meshed once at p=1 with its skeleton extracted (the full pipeline); the skeleton
+is written to JSON and the p=2 mesh reuses it through skeleton_path (same blocks, less time).
+"""
+from __future__ import annotations
+
+import functools
+import warnings
+
+import igl
+import meshio
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from conftest import data_path
+from vesselhex import cli
+from vesselhex.io.msh import write_msh
+from vesselhex.skeleton.readers import read_skeleton, write_skeleton_json
+from vesselhex.surface import prepare_surface
+from vesselhex.surface_pipeline import mesh_surface_file
+
+gmsh = pytest.importorskip("gmsh")
+
+SURFACES = ["abdominal-aorta-open", "abdominal-aorta-capped", "aorta-segment-closed",
+            "carotid-bifurcation-metres", "coronary-phantom"]
+# open ends (caps) and bifurcations. Coronary phantom: 7 open ends (inlet r 3.1 mm, six outlets
+# r 2.0 mm); pictures of the surface (pyvista, three axis views) show a tree with 5 bifurcations,
+# the number a binary tree with 7 ends has.
+EXPECTED = {"abdominal-aorta-open": (3, 1), "abdominal-aorta-capped": (3, 1), "aorta-segment-closed": (2, 0),
+            "carotid-bifurcation-metres": (3, 1), "coronary-phantom": (7, 5)}
+
+
+def surface_file(name: str):
+    return data_path("surfaces", f"{name}.stl")
+
+
+@functools.lru_cache(maxsize=None)
+def run(name: str, p: int, tmp: str):
+    """(Result, warnings) for one surface at order p, n_el=2; p=2 reuses the p=1 skeleton."""
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        if p == 1:
+            r = mesh_surface_file(surface_file(name), order=1, n_el=2)
+            write_skeleton_json(f"{tmp}/{name}.json", r.skeleton)
+        else:
+            run(name, 1, tmp)
+            r = mesh_surface_file(surface_file(name), order=p, n_el=2, skeleton_path=f"{tmp}/{name}.json")
+    return r, [str(x.message) for x in w]
+
+
+@pytest.fixture(scope="module")
+def tmpdir_str(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("surface_pipeline"))
+
+
+@pytest.fixture(scope="module")
+def gmsh_api():
+    started = not gmsh.isInitialized()
+    if started:
+        gmsh.initialize(["-nopopup"])
+    gmsh.option.setNumber("General.Terminal", 0)
+    yield gmsh
+    if started:
+        gmsh.finalize()
+
+
+def gmsh_quality_and_volume(api, path, p: int) -> tuple[np.ndarray, float]:
+    api.clear()
+    api.open(str(path))
+    types, _, _ = api.model.mesh.getElements(3)
+    assert len(types) == 1
+    t = int(types[0])
+    etags = np.sort(np.asarray(api.model.mesh.getElementsByType(t)[0], dtype=np.int64))
+    q = np.asarray(api.model.mesh.getElementQualities(etags, "minDetJac"))
+    lc, wts = api.model.mesh.getIntegrationPoints(t, f"Gauss{3 * p}")
+    det = np.asarray(api.model.mesh.getJacobians(t, lc)[1]).reshape(etags.size, -1)
+    return q, float(np.sum(det @ np.asarray(wts)))
+
+
+def closed_volume(V: np.ndarray, F: np.ndarray) -> float:
+    return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
+
+
+def wall_triangles(mesh) -> np.ndarray:
+    """(k, 3) triangles of the sub-quads of every wall boundary quad (tag 1)."""
+    p = mesh.order
+    Q = mesh.bfaces[mesh.bface_tag == 1]
+    a, b = np.meshgrid(np.arange(p), np.arange(p), indexing="ij")
+    c00 = (a + (p + 1) * b).ravel()
+    c10, c01, c11 = c00 + 1, c00 + p + 1, c00 + p + 2
+    T = np.concatenate([Q[:, np.stack([c00, c10, c11], 1)], Q[:, np.stack([c00, c11, c01], 1)]], axis=1)
+    return T.reshape(-1, 3).astype(np.int64)
+
+
+def local_radius(sk, x: np.ndarray) -> np.ndarray:
+    """Radius of the nearest skeleton point (skeleton densified along its segments)."""
+    e = sk.edges
+    t = np.linspace(0, 1, 9)[:, None, None]
+    P = ((1 - t) * sk.points[e[:, 0]] + t * sk.points[e[:, 1]]).reshape(-1, 3)
+    R = ((1 - t[..., 0]) * sk.radii[e[:, 0]] + t[..., 0] * sk.radii[e[:, 1]]).reshape(-1)
+    return R[cKDTree(P).query(x)[1]]
+
+
+# ------------------------------------------------------------------------------ validity
+@pytest.mark.parametrize("p", [1, 2])
+@pytest.mark.parametrize("name", SURFACES)
+def test_surface_meshes_valid_in_gmsh(gmsh_api, tmpdir_str, tmp_path, name, p):
+    r, w = run(name, p, tmpdir_str)
+    out = tmp_path / f"{name}_p{p}.msh"
+    write_msh(out, r.mesh)
+    q, vol = gmsh_quality_and_volume(gmsh_api, out, p)
+    ps = prepare_surface(surface_file(name))
+    v_ref = closed_volume(ps.V, ps.F)
+    bad = np.flatnonzero(q <= 0)
+    bb = np.unique(r.mesh.cell_block[bad])
+    print(f"{name} p={p}: {r.blocks.n_blocks} blocks, {q.size} elements, gmsh minDetJac min {q.min():.4g}, "
+          f"{bad.size} <= 0 in blocks {bb[:10].tolist()} (branches {np.unique(r.blocks.block_branch[bb]).tolist()}, "
+          f"-1 = junction); volume / capped surface volume {vol / v_ref:.4f}; timings "
+          f"{ {k: round(v, 2) for k, v in r.timings.items()} }; warnings {w}")
+    assert np.all(q > 0), f"{name} p={p}: {bad.size} of {q.size} elements with minDetJac <= 0 (min {q.min():.3g})"
+    assert abs(vol / v_ref - 1) <= 0.03, f"{name} p={p}: mesh volume / capped surface volume {vol / v_ref:.4f}"
+
+
+# ------------------------------------------------------------------------------ terminals / topology
+@pytest.mark.parametrize("name", SURFACES)
+def test_terminals_and_junctions(tmpdir_str, name):
+    n_caps, n_junctions = EXPECTED[name]
+    r, _ = run(name, 1, tmpdir_str)
+    sk = r.skeleton
+    assert len(r.caps) == n_caps
+    assert len(sk.terminals()) == n_caps
+    assert len(sk.junctions()) == n_junctions, f"{name}: {len(sk.junctions())} junctions, expected {n_junctions}"
+    assert np.all(sk.degree() <= 3)
+    # one cap group per open end in the mesh, the inlet at the largest cap
+    cap_tags = sorted(k for k in r.mesh.tag_names if k >= 2)
+    assert len(cap_tags) == n_caps
+    assert set(np.unique(r.mesh.bface_tag)) == {1, *cap_tags}
+    names = [r.mesh.tag_names[k] for k in cap_tags]
+    assert names.count("inlet") == 1
+    k_in = cap_tags[names.index("inlet")] - 2
+    assert np.isclose(r.blocks.cap_radius[k_in], r.blocks.cap_radius.max(), rtol=0.05)
+    # every cap's nodes lie in that cap's plane
+    for k, tag in enumerate(cap_tags):
+        c = r.caps[int(np.argmin(np.linalg.norm([cp.centre - r.blocks.cap_centre[k] for cp in r.caps], axis=1)))]
+        nodes = np.unique(r.mesh.bfaces[r.mesh.bface_tag == tag])
+        off = np.abs((r.mesh.points[nodes] - c.centre) @ c.normal)
+        assert off.max() <= 1e-9 * c.radius, f"{name}: cap {k} nodes {off.max() / c.radius:.2e} radii off its plane"
+
+
+# ------------------------------------------------------------------------------ fidelity
+@pytest.mark.parametrize("name", SURFACES)
+def test_wall_fidelity(tmpdir_str, name):
+    r, _ = run(name, 2, tmpdir_str)
+    ps = prepare_surface(surface_file(name))
+    Vw, Fw = ps.V, ps.F[ps.wall_faces]
+    mesh, sk = r.mesh, r.skeleton
+    # wall nodes on the (capped, rim-flattened) input wall
+    wn = np.unique(mesh.bfaces[mesh.bface_tag == 1])
+    x = mesh.points[wn]
+    d = np.sqrt(igl.point_mesh_squared_distance(x, Vw, Fw)[0]) / local_radius(sk, x)
+    # input wall sampled (area-weighted, random barycentric points) -> distance to the mesh wall
+    rng = np.random.default_rng(0)
+    A = 0.5 * np.linalg.norm(np.cross(Vw[Fw[:, 1]] - Vw[Fw[:, 0]], Vw[Fw[:, 2]] - Vw[Fw[:, 0]]), axis=1)
+    f = rng.choice(len(Fw), size=20000, p=A / A.sum())
+    u, v = rng.random((2, f.size))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    s = Vw[Fw[f, 0]] + u[:, None] * (Vw[Fw[f, 1]] - Vw[Fw[f, 0]]) + v[:, None] * (Vw[Fw[f, 2]] - Vw[Fw[f, 0]])
+    back = np.sqrt(igl.point_mesh_squared_distance(s, mesh.points, wall_triangles(mesh))[0]) / local_radius(sk, s)
+    print(f"{name}: wall nodes -> input wall max {d.max():.3g} x r; input wall -> mesh wall max {back.max():.3g}, "
+          f"99.9% {np.quantile(back, 0.999):.3g}, median {np.median(back):.3g} x r")
+    assert d.max() <= 1e-6, f"{name}: a wall node is {d.max():.3g} local radii off the input surface"
+    assert back.max() <= 0.10, f"{name}: input wall {back.max():.3g} local radii from the mesh wall"
+
+
+# ------------------------------------------------------------------------------ units
+def test_metres_and_millimetres_give_the_same_mesh(tmpdir_str):
+    r_m, _ = run("carotid-bifurcation-metres", 1, tmpdir_str)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r_mm = mesh_surface_file(surface_file("carotid-bifurcation-metres"), order=1, n_el=2, scale=1000.0)
+    a, b = r_mm.mesh.points, 1000.0 * r_m.mesh.points
+    assert a.shape == b.shape
+    np.testing.assert_array_equal(r_mm.mesh.cells, r_m.mesh.cells)
+    rel = np.abs(a - b).max() / np.ptp(a, axis=0).max()
+    print(f"carotid: metres x 1000 vs millimetres: max node difference {rel:.3g} x extent")
+    assert rel <= 1e-6
+
+
+# ------------------------------------------------------------------------------ bad surfaces
+def _tube(n_around=24, n_along=12, r=1.0, length=6.0, offset=(0.0, 0.0, 0.0)):
+    t = np.linspace(0, 2 * np.pi, n_around, endpoint=False)
+    z = np.linspace(0, length, n_along)
+    V = np.stack([np.tile(r * np.cos(t), n_along), np.tile(r * np.sin(t), n_along), np.repeat(z, n_around)], 1)
+    i, j = np.meshgrid(np.arange(n_around), np.arange(n_along - 1), indexing="ij")
+    a = j * n_around + i
+    b = j * n_around + (i + 1) % n_around
+    F = np.concatenate([np.stack([a, b, b + n_around], -1), np.stack([a, b + n_around, a + n_around], -1)]).reshape(-1, 3)
+    return V + np.asarray(offset), F
+
+
+def _sphere():
+    V, F = igl.icosahedron()
+    V, F = igl.upsample(V, F, 2)
+    return V / np.linalg.norm(V, axis=1)[:, None], F
+
+
+def _bad_surfaces(tmp):
+    out = {}
+    (tmp / "empty.stl").write_bytes(b"")
+    out["empty"] = tmp / "empty.stl"
+    (tmp / "garbage.stl").write_bytes(np.random.default_rng(1).integers(0, 256, 3000, dtype=np.uint8).tobytes())
+    out["garbage"] = tmp / "garbage.stl"
+    V1, F1 = _tube()
+    V2, F2 = _tube(offset=(5.0, 0, 0))
+    out["two tubes"] = (np.vstack([V1, V2]), np.vstack([F1, F2 + len(V1)]))
+    V, F = _tube()
+    side = np.flatnonzero((V[F].mean(1)[:, 2] > 2.5) & (V[F].mean(1)[:, 2] < 3.5) & (V[F].mean(1)[:, 0] > 0.7))
+    out["hole in the wall"] = (V, np.delete(F, side, axis=0))
+    V, F = _sphere()
+    e = F[0, :2]
+    out["non-manifold edge"] = (np.vstack([V, [[0.0, 0.0, 3.0]]]), np.vstack([F, [[e[0], e[1], len(V)]]]))
+    for k, v in list(out.items()):
+        if isinstance(v, tuple):
+            path = tmp / (k.replace(" ", "_") + ".stl")
+            meshio.write(path, meshio.Mesh(v[0], [("triangle", v[1])]), binary=True)
+            out[k] = path
+    return out
+
+
+def test_bad_surfaces_give_one_line_errors(tmp_path, capsys):
+    for what, path in _bad_surfaces(tmp_path).items():
+        out = tmp_path / f"{path.stem}.msh"
+        code = cli.main(["mesh", str(path), "-o", str(out)])
+        err = capsys.readouterr().err.strip().splitlines()
+        print(what, "->", err)
+        assert code == 2, f"{what}: exit code {code}"
+        errs = [e for e in err if e.startswith("vesselhex: error:")]
+        assert len(errs) == 1 and len([e for e in err if not e.startswith("vesselhex: warning:")]) == 1, \
+            f"{what}: {err}"
+        assert not out.exists() and not list(tmp_path.glob(f".{out.name}*")), f"{what}: output left behind"
+
+
+# ------------------------------------------------------------------------------ skeleton command
+def test_skeleton_command_writes_json_and_vtp(tmp_path, capsys):
+    out = tmp_path / "sk.json"
+    code = cli.main(["skeleton", str(surface_file("carotid-bifurcation-metres")), "-o", str(out), "--scale", "1000"])
+    assert code == 0, capsys.readouterr().err
+    a = read_skeleton(out)
+    # the .vtp polyline, read by VTK itself (VMTK-style radius array)
+    import vtk
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    rd = vtk.vtkXMLPolyDataReader()
+    rd.SetFileName(str(out.with_suffix(".vtp")))
+    rd.Update()
+    pd = rd.GetOutput()
+    assert pd.GetNumberOfLines() == len(a.edges)
+    np.testing.assert_allclose(vtk_to_numpy(pd.GetPoints().GetData()), a.points, rtol=1e-12)
+    np.testing.assert_allclose(vtk_to_numpy(pd.GetPointData().GetArray("MaximumInscribedSphereRadius")), a.radii,
+                               rtol=1e-12)
+    assert len(a.terminals()) == 3 and len(a.junctions()) == 1
+    assert 0.5 < a.radii.max() < 4.0  # millimetres
+    assert "inlet" in a.names.values()
