@@ -92,7 +92,7 @@ def describe_bad(q: np.ndarray, mesh=None, blocks=None) -> str:
         bb = np.unique(mesh.cell_block[bad])
         msg += f", in blocks {bb[:8].tolist()}"
         if blocks is not None:
-            msg += f" of branches {np.unique(blocks.block_branch[bb]).tolist()} (-1: junction)"
+            msg += f", block_branch {np.unique(blocks.block_branch[bb]).tolist()}"
     return msg + ")"
 
 
