@@ -140,3 +140,47 @@ def test_cap_rim_projection_on_real_vessel():
         assert dseg.max() < 1e-8 * cap.radius
         # inside/outside: just inside the vessel is negative
         assert s.value((cap.centre - 0.1 * cap.radius * cap.normal)[None])[0] < 0
+
+
+@pytest.fixture(scope="module")
+def aorta():
+    ps = prepare_surface(data_path("surfaces", "abdominal-aorta-open.stl"))
+    return ps, SignedDistanceSurface.from_prepared(ps, wall_only=False), SignedDistanceSurface.from_prepared(ps)
+
+
+def test_value_equals_libigl_signed_distance_on_real_vessel(aorta):
+    ps, s, _ = aorta
+    rng = np.random.default_rng(5)
+    lo, hi = ps.V.min(0), ps.V.max(0)
+    x = np.vstack([lo + rng.random((20000, 3)) * (hi - lo),
+                   ps.V[rng.integers(0, len(ps.V), 20000)] + rng.normal(scale=0.3, size=(20000, 3))])
+    ref, _, _, _ = igl.signed_distance(x, ps.V, ps.F, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+    d = s.value(x)
+    np.testing.assert_allclose(d, ref, rtol=0, atol=1e-12 * s.diagonal)
+    # sign oracle independent of pseudonormals: the exact winding number
+    w = igl.winding_number(ps.V, ps.F, x)
+    far = np.abs(d) > 1e-6 * s.diagonal
+    assert np.all((w[far] > 0.5) == (d[far] < 0))
+    v, g = s.value_and_gradient(x)
+    np.testing.assert_array_equal(v, d)
+    np.testing.assert_array_equal(g, s.gradient(x))
+
+
+def test_wall_only_keeps_rim_nodes_off_the_caps(aorta):
+    ps, full, wall = aorta
+    cap_set = set(ps.cap_faces.tolist())
+    for cap in ps.caps:
+        # 95% of the way from the centre to the (not circular) rim, just inside
+        ring = cap.centre + 0.95 * (ps.V[cap.loop] - cap.centre)
+        # just inside the vessel next to the rim: the closest face of the closed surface is the cap
+        x = ring - 0.02 * cap.radius * cap.normal
+        _, I_full = full.closest(x)
+        assert np.mean([i in cap_set for i in I_full]) > 0.5
+        p = wall.project(x)
+        _, I_wall = wall.closest(x)
+        assert not any(i in cap_set for i in I_wall)
+        d2, _, _ = igl.point_mesh_squared_distance(p.points, ps.V, ps.F[ps.wall_faces])
+        assert np.sqrt(d2).max() < 1e-9 * cap.radius
+        # still inside (negative), outside beyond the cap plane (positive)
+        assert np.all(wall.value(x) < 0)
+        assert np.all(wall.value(cap.centre[None] + 0.05 * cap.radius * cap.normal) > 0)
