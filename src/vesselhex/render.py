@@ -393,6 +393,9 @@ def render_skeleton(skeleton, path: str | os.PathLike, surface: tuple | None = N
     pl = _plotter(pv, size)
     line = pv.PolyData(pts, lines=np.hstack([np.full((len(e), 1), 2), e]).ravel())
     line.point_data["radius"] = r
+    # Tubes around separate 2-point segments overlap at every bend (rings in the translucent
+    # wall, notches in the centreline): join the segments into polylines first.
+    line = line.strip(join=True)
     rmed = float(np.median(r))
     if surface is not None:
         V, F = (np.asarray(a) for a in surface)
@@ -405,7 +408,7 @@ def render_skeleton(skeleton, path: str | os.PathLike, surface: tuple | None = N
         pl.add_mesh(wall, color="#c9c9c9", opacity=0.22, smooth_shading=True, specular=0.2)
         view_pts = np.vstack([pts + rmed, pts - rmed])
     thin = line.copy()
-    thin.point_data["radius_thin"] = np.full(len(pts), 0.12 * rmed)
+    thin.point_data["radius_thin"] = np.full(thin.n_points, 0.12 * rmed)
     centre = thin.tube(scalars="radius_thin", absolute=True, n_sides=16, capping=True)
     pl.add_mesh(centre, scalars="radius", cmap="viridis", smooth_shading=True,
                 scalar_bar_args=_scalar_bar_args(pl, "radius"))
