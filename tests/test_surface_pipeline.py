@@ -232,16 +232,19 @@ def _bad_surfaces(tmp):
 
 
 def test_bad_surfaces_give_one_line_errors(tmp_path, capsys):
+    seen = []
     for what, path in _bad_surfaces(tmp_path).items():
         out = tmp_path / f"{path.stem}.msh"
         code = cli.main(["mesh", str(path), "-o", str(out)])
         err = capsys.readouterr().err.strip().splitlines()
-        print(what, "->", err)
+        seen.append(f"{what} -> {err}")
         assert code == 2, f"{what}: exit code {code}"
         errs = [e for e in err if e.startswith("vesselhex: error:")]
         assert len(errs) == 1 and len([e for e in err if not e.startswith("vesselhex: warning:")]) == 1, \
             f"{what}: {err}"
         assert not out.exists() and not list(tmp_path.glob(f".{out.name}*")), f"{what}: output left behind"
+    with capsys.disabled():
+        print("\n" + "\n".join(seen))
 
 
 # ------------------------------------------------------------------------------ skeleton command
