@@ -367,9 +367,10 @@ def build_lumen_blocks(
     caps: list[dict] | None = None,
     circular_threshold: float = 1.15,
     m: int | None = None,
+    normals: np.ndarray | None = None,
     convex_threshold: float = 0.9,
     inset: float = 1e-3,
-    repair_below: float = 0.05,
+    repair_below: float = 0.3,
     return_sections: bool = False,
 ):
     """Block structure of an unbranched lumen with arbitrary (simply connected) cross-sections.
@@ -383,6 +384,9 @@ def build_lumen_blocks(
         through the terminals perpendicular to the end segments (the surface must reach them).
     circular_threshold: sections whose MVEE aspect ratio is below it are treated as circular (the
         reference direction is carried along instead of taken from the ellipse axes).
+    normals: optional (n_points, 3) section-plane normals per skeleton point (any sign), e.g. the
+        aorta's centreline direction for a false lumen whose own skeleton meanders around it;
+        default: bisectors of the chain segments (end segments at the terminals).
     m: template size (default: the largest section elongation rounded, 1 for circular lumina).
     repair_below: sections with a 2-D quad corner value below it get their inner nodes smoothed
         locally (pointed crescent tips).
@@ -404,6 +408,15 @@ def build_lumen_blocks(
     normal[0], normal[-1] = tan[0], tan[-1]
     bis = tan[:-1] + tan[1:]
     normal[1:-1] = bis / np.linalg.norm(bis, axis=1, keepdims=True)
+    if normals is not None:
+        given = np.asarray(normals, dtype=np.float64)
+        if given.shape != (skeleton_chain.n_points, 3) or not np.all(np.isfinite(given)):
+            raise InputError(f"normals must be ({skeleton_chain.n_points}, 3) finite, got {given.shape}")
+        given = given[order] / np.maximum(np.linalg.norm(given[order], axis=1, keepdims=True), 1e-300)
+        given *= np.where(np.sum(given * normal, axis=1) < 0, -1.0, 1.0)[:, None]
+        if np.any(np.sum(given * normal, axis=1) < 0.2):
+            raise InputError("normals: some section normals are nearly perpendicular to the skeleton chain")
+        normal = given
     origin = pts.copy()
     cap_sel: list[dict | None] = [None, None]
     for end, (idx, out) in enumerate(((0, -tan[0]), (k - 1, tan[-1]))):
