@@ -258,7 +258,7 @@ def _read_stl(name):
                                           ("aorta-segment-closed.stl", 0, 2)])
 def test_closed_surfaces_without_caps(name, n_j, n_t):
     V, F = _read_stl(name)
-    sk = _quiet_extract(V, F)
+    sk = _quiet_extract(V, F, max_triangles=12_000)  # the segment (24k) goes through decimation
     # VMTK's capped aorta is stored inward-oriented: the oracle needs outward faces
     vol = np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum()
     check_skeleton(sk, V, F if vol > 0 else F[:, ::-1], n_junctions=n_j, n_terminals=n_t)
@@ -284,7 +284,7 @@ def test_prepared_surfaces_with_caps(name, n_j, n_t):
     e = np.unique(np.sort(np.concatenate([ps.F[:, [0, 1]], ps.F[:, [1, 2]], ps.F[:, [2, 0]]]), axis=1), axis=0)
     assert len(ps.V) - len(e) + len(ps.F) == 2, "capped surface must be genus 0"
     assert len(ps.caps) == n_t
-    sk = _quiet_extract(ps.V, ps.F, caps=ps.caps)
+    sk = _quiet_extract(ps.V, ps.F, caps=ps.caps, max_triangles=12_000)
     check_skeleton(sk, ps.V, ps.F, caps=ps.caps, n_junctions=n_j, n_terminals=n_t,
                    winding=name.startswith("coronary"))
     assert set(sk.names.values()) == {f"cap_{i}" for i in range(n_t)}
