@@ -84,7 +84,7 @@ def mesh_lumen(
 def merge_meshes(meshes: list[HexMesh], names: list[str]) -> HexMesh:
     """One HexMesh from several single-region meshes of the same order (nodes not shared):
     region r = meshes[r], named names[r]; boundary tags renumbered (wall first, then caps, per
-    mesh) and named "<names[r]>_<tag name>"."""
+    mesh) and named "<names[r]>_<tag name>" (names that already carry that prefix are kept)."""
     if len(meshes) != len(names) or not meshes:
         raise InputError("merge_meshes needs one name per mesh")
     p = meshes[0].order
@@ -104,7 +104,7 @@ def merge_meshes(meshes: list[HexMesh], names: list[str]) -> HexMesh:
         for t in old:
             remap[t] = next_tag
             base = m.tag_names.get(t, "wall" if t == FACE_WALL else f"cap_{t - FACE_CAP0}")
-            tag_names[next_tag] = f"{nm}_{base}"
+            tag_names[next_tag] = base if base.startswith(f"{nm}_") else f"{nm}_{base}"
             next_tag += 1
         lut = np.zeros(max(old) + 1 if old else 1, dtype=np.int32)
         for t, nt in remap.items():
@@ -166,7 +166,4 @@ def mesh_dissection(dissection, order: int = 2, n_el: int = 1, follow_true: bool
     """Both lumina of a synth.Dissection in one HexMesh: regions 0 true_lumen / 1 false_lumen,
     boundary tags true_lumen_wall, true_lumen_inlet, true_lumen_outlet, false_lumen_wall, ..."""
     parts = mesh_dissection_lumina(dissection, order=order, n_el=n_el, follow_true=follow_true, **block_kw)
-    meshes = [parts[n][1] for n in LUMINA]
-    for m in meshes:  # back to plain tag names: merge_meshes adds the lumen prefix
-        m.tag_names = {t: v.split("_lumen_", 1)[-1] for t, v in m.tag_names.items()}
-    return merge_meshes(meshes, list(LUMINA))
+    return merge_meshes([parts[n][1] for n in LUMINA], list(LUMINA))
