@@ -2,7 +2,6 @@
 terminal extension, junction bulge, projection accuracy, cost independent of skeleton size."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -279,9 +278,10 @@ def parallel_tubes(n_tubes: int, R=1.0, length=6.0, gap=20.0) -> Skeleton:
 
 
 def test_cost_does_not_grow_with_skeleton_size():
+    """Spatial culling: the work per point (candidate segments evaluated) does not grow with the
+    skeleton. Wall-clock speed is measured in bench/bench_convolution.py, not asserted here."""
     rng = np.random.default_rng(7)
     npts = 100_000
-    per_point = {}
     counts = {}
     for n_tubes in (100, 10_000):
         sk = parallel_tubes(n_tubes)
@@ -289,18 +289,12 @@ def test_cost_does_not_grow_with_skeleton_size():
         tube = rng.integers(0, n_tubes, npts)
         ang = rng.uniform(0, 2 * np.pi, npts)
         x = sk.points[tube] + np.column_stack([np.cos(ang), np.sin(ang), rng.uniform(0.5, 5.5, npts)])
-        cs.value_and_gradient(x[:1000])  # warm up
-        best = np.inf
-        for _ in range(5):
-            t0 = time.perf_counter()
-            v, _ = cs.value_and_gradient(x)
-            best = min(best, time.perf_counter() - t0)
+        v, _ = cs.value_and_gradient(x)
         assert np.abs(v).max() < 1e-9  # every point on its own tube's wall: no cross-talk
-        per_point[n_tubes] = best / npts
         counts[n_tubes] = cs.candidate_counts(x).mean()
-    print("per-point time", per_point, "candidates", counts)
+    print("candidates per point", counts)
     assert counts[10_000] <= 1.5 * counts[100]
-    assert per_point[10_000] < 3.0 * per_point[100]
+    assert counts[100] < 4
 
 
 def test_user_errors():

@@ -269,8 +269,8 @@ def _add_mesh_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--level", type=float, default=0.25,
                    help="skeleton input: iso-value c of the convolution field, 0 < c < 2; smaller follows "
                         "the radii more tightly (default 0.25)")
-    p.add_argument("--spacing", type=float, default=1.0,
-                   help="largest distance between cross-sections along a vessel, in local radii (default 1)")
+    p.add_argument("--spacing", type=float, default=2.0,
+                   help="largest distance between cross-sections along a vessel, in local radii (default 2)")
     p.add_argument("--inlet", type=int, default=None,
                    help="skeleton point id of the inlet (default: the terminal of largest radius)")
     p.add_argument("--scale", type=float, default=1.0,

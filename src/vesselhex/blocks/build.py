@@ -50,7 +50,7 @@ class BlockOptions:
                  or the one named "inlet" in the skeleton).
     """
 
-    spacing: float = 1.0
+    spacing: float = 2.0
     clean_ratio: float = 1.3
     margin: float = 0.25
     min_gap: float = 0.35

@@ -141,22 +141,40 @@ def _read_synthaorta(path: Path) -> Skeleton:
 
 
 def _read_vmtk_vtp(path: Path) -> Skeleton:
-    """VMTK centreline: polylines with a MaximumInscribedSphereRadius point array."""
+    """VMTK centreline: polylines with a MaximumInscribedSphereRadius point array (read with VTK)."""
     try:
-        import meshio
-        m = meshio.read(path)
-    except Exception as exc:  # meshio raises many types for garbled files
-        raise InputError(f"{path}: cannot read VTP polylines ({exc.__class__.__name__})") from None
-    rname = next((k for k in m.point_data if k.lower().startswith("maximuminscribedsphereradius")), None)
+        from vtkmodules.util.numpy_support import vtk_to_numpy
+        from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+    except ImportError:  # pragma: no cover - vtk is a dependency of the viz extra
+        raise InputError(f"{path}: reading .vtp centrelines needs VTK (pip install vesselhex[viz])") from None
+    reader = vtkXMLPolyDataReader()
+    if not reader.CanReadFile(str(path)):
+        raise InputError(f"{path}: not a readable VTK XML polydata (.vtp) file")
+    reader.SetFileName(str(path))
+    reader.Update()
+    poly = reader.GetOutput()
+    if poly is None or poly.GetNumberOfPoints() == 0:
+        raise InputError(f"{path}: contains no points")
+    pd = poly.GetPointData()
+    names = [pd.GetArrayName(i) for i in range(pd.GetNumberOfArrays())]
+    rname = next((k for k in names if k and k.lower().startswith("maximuminscribedsphereradius")), None)
     if rname is None:
         raise InputError(f"{path}: no MaximumInscribedSphereRadius point array (not a VMTK centreline?)")
-    lines = [c.data for c in m.cells if c.type == "line"]
-    if not lines:
+    lines = poly.GetLines()
+    if lines is None or lines.GetNumberOfCells() == 0:
         raise InputError(f"{path}: contains no polylines")
-    edges = np.concatenate(lines).astype(np.int64)
-    pts = np.asarray(m.points, dtype=np.float64)
-    rad = np.asarray(m.point_data[rname], dtype=np.float64).reshape(-1)
-    return merge_coincident(pts, rad, edges)
+    offsets = vtk_to_numpy(lines.GetOffsetsArray()).astype(np.int64)
+    conn = vtk_to_numpy(lines.GetConnectivityArray()).astype(np.int64)
+    edges = []
+    for a, b in zip(offsets[:-1], offsets[1:]):
+        ids = conn[a:b]
+        if len(ids) > 1:
+            edges.append(np.stack([ids[:-1], ids[1:]], axis=1))
+    if not edges:
+        raise InputError(f"{path}: polylines have no segments")
+    pts = vtk_to_numpy(poly.GetPoints().GetData()).astype(np.float64)
+    rad = vtk_to_numpy(pd.GetArray(rname)).astype(np.float64).reshape(-1)
+    return merge_coincident(pts, rad, np.concatenate(edges))
 
 
 def merge_coincident(points: np.ndarray, radii: np.ndarray, edges: np.ndarray, rel_tol: float = 1e-9) -> Skeleton:
