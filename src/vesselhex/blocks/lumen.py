@@ -25,7 +25,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from vesselhex.blocks.checks import corner_jacobians, tag_faces
-from vesselhex.blocks.frames import any_perpendicular
 from vesselhex.blocks.structure import BlockStructure
 from vesselhex.blocks.template import F_CORNER, F_MID
 from vesselhex.ellipse import mvee
@@ -438,29 +437,31 @@ def build_lumen_blocks(
     cut_origin = origin + shift[:, None] * normal  # terminal cuts slightly inside
 
     frames = np.empty((k, 2, 3))
-    shapes: list[SectionShape] = []
     aspect = np.empty(k)
     semi = np.empty((k, 2))
     convex = np.empty(k)
-    e_prev = None
-    anchors_prev = None  # 3-D anchor points of the previous section
+    loops, ells = [], []
     for i in range(k):
-        n = normal[i]
-        if e_prev is None:
-            f1 = any_perpendicular(n)
-        else:
-            f1 = e_prev - (e_prev @ n) * n
-            f1 /= np.linalg.norm(f1)
-        frame = np.stack([f1, np.cross(n, f1)])
         try:
-            p2, frame = lumen_boundary(V, F, cut_origin[i], n, frame)
+            p2, frames[i] = lumen_boundary(V, F, cut_origin[i], normal[i])
         except InputError as exc:
             raise MeshingError(f"lumen section {i} at {np.round(cut_origin[i], 3).tolist()}: {exc}") from exc
-        frames[i] = frame
         e = mvee(p2)
         aspect[i], semi[i] = e.aspect_ratio, e.semi_axes
         convex[i] = _convexity(p2)
-        loop = _Loop(p2)
+        loops.append(_Loop(p2))
+        ells.append(e)
+    # anchors are tracked from the most elongated section (a well-defined axis) towards both ends,
+    # so circular stretches inherit the direction of the elliptic ones next to them
+    i0 = int(np.argmax(aspect)) if aspect.max() >= circular_threshold else 0
+    visit = list(range(i0, -1, -1)) + list(range(i0 + 1, k))
+    shapes: list[SectionShape | None] = [None] * k
+    for i in visit:
+        if i == i0 + 1:
+            anchors_prev = anchors_of[i0]
+        elif i == i0:
+            anchors_prev, anchors_of = None, {}
+        loop, e, frame = loops[i], ells[i], frames[i]
         prev2 = None if anchors_prev is None else tuple((a - cut_origin[i]) @ frame.T for a in anchors_prev)
         if convex[i] >= convex_threshold:
             if aspect[i] >= circular_threshold:
@@ -481,12 +482,9 @@ def build_lumen_blocks(
                 swap = np.sum((p1 - prev2[0]) ** 2) + np.sum((p0 - prev2[1]) ** 2)
                 if swap < keep:
                     s0, s1 = s1, s0
-        sh = section_shape(p2, s0, s1)
-        shapes.append(sh)
-        a3 = [cut_origin[i] + loop.at(s) @ frame for s in (s0, s1)]
-        anchors_prev = a3
-        e_dir = a3[1] - a3[0]
-        e_prev = e_dir / np.linalg.norm(e_dir)
+        shapes[i] = section_shape(loop.p, s0, s1)
+        anchors_prev = [cut_origin[i] + loop.at(sv) @ frame for sv in (s0, s1)]
+        anchors_of[i] = anchors_prev
 
     elong = np.array([sh.elongation for sh in shapes])
     if m is None:
