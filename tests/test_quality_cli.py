@@ -90,16 +90,30 @@ def png_stats(path: Path) -> tuple[tuple[int, int], float, int, np.ndarray]:
     return size, float(rgb.astype(np.float64).var()), colours, rgb
 
 
-def bar_heights(rgb: np.ndarray, colour: np.ndarray, tol: int = 40) -> list[int]:
-    """Heights in pixels of the bars drawn in `colour`, left to right (bars split by the
-    median line are joined again)."""
-    mask = np.all(np.abs(rgb.astype(np.int64) - colour) <= tol, axis=2)
-    cols = mask.sum(axis=0)
-    on = np.flatnonzero(cols > 0)
-    if on.size == 0:
-        return []
-    groups = np.split(on, np.flatnonzero(np.diff(on) > 8) + 1)  # median line: a few px gap
-    return [int(np.median(cols[g][cols[g] >= 0.5 * cols[g].max()])) for g in groups]
+def bar_heights(rgb: np.ndarray, colour: np.ndarray, nbins: int, tol: int = 40) -> np.ndarray:
+    """(nbins,) heights in pixels of the bars drawn in `colour`, one per bin, read at the bin
+    centres (bins of equal width along the x axis, found as the long dark bottom spine)."""
+    dark = np.all(rgb < 100, axis=2)
+    rows = np.flatnonzero(dark.sum(axis=1) > 0.5 * rgb.shape[1])
+    assert rows.size, "no x axis found in the histogram"
+    x = np.flatnonzero(dark[rows[-1]])
+    x0, x1 = x.min(), x.max()
+    mask = np.all(np.abs(rgb.astype(np.int64) - colour) <= tol, axis=2)[: rows[0]][::-1]  # upwards
+    # A bar stands on the axis: the run of bar-coloured pixels starting within 4 px above it
+    # (this leaves out the legend's colour patches).
+    start = np.argmax(mask[:5], axis=0)
+    standing = mask[:5].any(axis=0)
+    runs = np.array([np.argmin(np.r_[mask[s0:, c], False]) for c, s0 in enumerate(start)])
+    cols = np.where(standing, runs, 0)
+    width = (x1 - x0) / nbins
+    out = np.zeros(nbins)
+    for i in range(nbins):
+        lo, hi = int(x0 + (i + 0.1) * width), int(x0 + (i + 0.9) * width)
+        c = cols[lo:hi]
+        # Median over the bar's columns: a median line crossing the bar (black, or in the bar's
+        # own colour and running above it) covers only a few of them.
+        out[i] = np.median(c[c > 0]) if np.count_nonzero(c) > 3 else 0.0
+    return out
 
 
 def right_closed_counts(v: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -245,12 +259,11 @@ def test_histogram_png(arch):
     assert h["median"] == pytest.approx(np.median(sj), abs=1e-12)
 
     # The bars in the picture have the heights of the counts (tallest bar = largest count).
-    heights = bar_heights(rgb, BAR_RGB)
     counts = np.asarray(h["counts"], dtype=np.float64)
-    tall = max(heights)
-    expect = counts / counts.max() * tall
-    assert len(heights) == int(np.count_nonzero(expect >= 3)), (heights, counts)
-    np.testing.assert_allclose(heights, expect[expect >= 3], atol=3)
+    heights = bar_heights(rgb, BAR_RGB, len(counts))
+    assert heights.max() > 0.3 * HIST_SIZE[1]
+    expect = counts / counts.max() * heights.max()
+    np.testing.assert_allclose(heights, expect, atol=6, err_msg=f"bar heights {heights} for counts {counts}")
 
 
 def test_histogram_compare_two_meshes(arch):
@@ -268,8 +281,16 @@ def test_histogram_compare_two_meshes(arch):
     assert json.loads(js)["scaled_jacobian"] == data["compare"]["scaled_jacobian"]
     size, var, colours, rgb = png_stats(png)
     assert size == HIST_SIZE and var > 200 and colours > 20
-    # both series drawn: bars of both colours
-    assert bar_heights(rgb, BAR_RGB) and bar_heights(rgb, CMP_RGB)
+    # both series drawn side by side, as percentages of their own element counts
+    from vesselhex.plots import BIN_EDGES, bin_counts
+    from vesselhex.quality import scaled_jacobian
+
+    nb = len(BIN_EDGES) - 1
+    pct = [100.0 * bin_counts(scaled_jacobian(m)) / m.n_cells for m in (arch["result"].mesh, cube)]
+    hb, hc = bar_heights(rgb, BAR_RGB, nb), bar_heights(rgb, CMP_RGB, nb)
+    scale = max(hb.max(), hc.max()) / max(pct[0].max(), pct[1].max())
+    np.testing.assert_allclose(hb, pct[0] * scale, atol=6)
+    np.testing.assert_allclose(hc, pct[1] * scale, atol=6)
 
     rc, out, _ = run(["quality", arch["msh"], "--compare", other])
     assert rc == 0
