@@ -181,7 +181,10 @@ def cmd_demo(args, con: Console) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print_summary(con, summary, outputs)
-        con.say(f"\nEverything is in {out.resolve()}/ — open aortic_arch.msh in gmsh or aortic_arch.vtu in ParaView.")
+        if args.pictures_only:
+            con.say(f"\nThe pictures are in {out.resolve()}/")
+        else:
+            con.say(f"\nEverything is in {out.resolve()}/ — open aortic_arch.msh in gmsh or aortic_arch.vtu in ParaView.")
     return 0
 
 
@@ -204,9 +207,11 @@ def cmd_quality(args, con: Console) -> int:
 
         sj = scaled_jacobian(mesh)
         cmp = scaled_jacobian(other) if other is not None else None
-        quality_histogram(sj, args.histogram, compare=cmp,
-                          labels=(Path(args.mesh).name, Path(args.compare).name if args.compare else "other"))
+        drawn = quality_histogram(sj, args.histogram, compare=cmp,
+                                  labels=(Path(args.mesh).name, Path(args.compare).name if args.compare else "other"))
         report["histogram_png"] = str(args.histogram)
+        report["histogram_png_bins"] = {"edges": [float(e) for e in drawn["edges"]],
+                                        "counts": [int(c) for c in drawn["counts"]]}
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -231,6 +236,11 @@ def cmd_render(args, con: Console) -> int:
     result = mesh_file(args.input, order=args.order, n_el=args.n_el, level=args.level,
                        block_options=_block_options(args), scale=args.scale, progress=con.progress())
     paths = _pictures(result, Path(args.output), con)
+    if args.json:
+        summary = result.summary()
+        summary["outputs"] = paths
+        print(json.dumps(summary, indent=2))
+        return 0
     for p in paths:
         con.say(f"wrote {p}")
     return 0
@@ -283,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Fully hexahedral, block-structured, higher-order meshes of blood vessels.")
     ap.add_argument("--version", action="version", version=f"vesselhex {__version__}")
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
+    common.add_argument("--quiet", "-q", action="store_true",
+                        help="print nothing on stdout, no progress bar; errors still go to stderr")
     common.add_argument("--verbose", "-v", action="store_true", help="print more detail")
     common.add_argument("--json", action="store_true", help="print a machine-readable JSON summary on stdout")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -298,7 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--msh-version", default="4.1", choices=["4.1", "2.2"], help="gmsh file version (default 4.1)")
     m.add_argument("--binary", action="store_true", help="write binary .msh instead of ASCII")
     m.add_argument("--skeleton", default=None, help="surface input: use this skeleton instead of extracting one")
-    m.add_argument("--pictures", default=None, metavar="DIR", help="also write PNG pictures into DIR")
+    m.add_argument("--pictures", default=None, metavar="DIR",
+                   help="also write skeleton.png, blocks.png, mesh.png, cut.png (1600x1200) and "
+                        "quality_histogram.png (1600x1000) into DIR (needs the viz extra)")
     _add_mesh_options(m)
     m.set_defaults(func=cmd_mesh)
 
@@ -315,13 +328,18 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Scaled Jacobian and minJ/maxJ of a hexahedral mesh: .msh (2.2/4.1, any order), "
                                    ".vtu, or SynthAorta raw MeshNodes_<i>.bin (with --ref).")
     q.add_argument("mesh", help="mesh file")
-    q.add_argument("--ref", type=int, default=None, help="SynthAorta raw meshes: refinement level 1, 2, 4 or 8")
-    q.add_argument("--histogram", default=None, metavar="PNG", help="draw a histogram of the scaled Jacobian")
-    q.add_argument("--compare", default=None, metavar="MESH", help="overlay a second mesh in the histogram")
+    q.add_argument("--ref", type=int, default=None, metavar="R",
+                   help="SynthAorta raw meshes: elements per block edge, 1, 2, 4 or 8 (default 8)")
+    q.add_argument("--histogram", default=None, metavar="PNG",
+                   help="draw the scaled-Jacobian histogram (1600x1000 PNG, the median marked, invalid "
+                        "elements in red)")
+    q.add_argument("--compare", default=None, metavar="MESH",
+                   help="also report a second mesh, and draw it beside the first in the histogram (in %%)")
     q.set_defaults(func=cmd_quality)
 
     r = sub.add_parser("render", parents=[common], help="pictures of skeleton, blocks, mesh and a cut",
-                       description="Mesh the input and write PNG pictures (needs the viz extra).")
+                       description="Mesh the input (no mesh file is written) and write skeleton.png, blocks.png, mesh.png, "
+                                   "cut.png and quality_histogram.png into DIR (needs the viz extra).")
     r.add_argument("input", help="skeleton or surface file")
     r.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for the pictures")
     _add_mesh_options(r)
@@ -334,7 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--order", "-p", type=int, default=3, help="polynomial order (default 3)")
     d.add_argument("--n-el", "-n", type=int, default=2, dest="n_el", help="elements per block edge (default 2)")
     d.add_argument("--no-pictures", action="store_true", help="skip the pictures")
-    d.add_argument("--pictures-only", action="store_true", help="write only pictures (for docs/)")
+    d.add_argument("--pictures-only", action="store_true",
+                   help="write the pictures and skeleton.json but no mesh files (docs/make_docs.py uses this)")
     d.set_defaults(func=cmd_demo)
 
     y = sub.add_parser("synth", parents=[common], help="write synthetic test geometries",
@@ -365,6 +384,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("vesselhex: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `vesselhex quality m.msh --json | head`
+        sys.stdout = None
+        return 0
 
 
 if __name__ == "__main__":

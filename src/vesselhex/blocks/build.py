@@ -32,6 +32,7 @@ from vesselhex.skeleton.graph import Skeleton
 
 
 _DEBUG = False
+RAY_WINDOW = (0.7, 1.4)  # accepted wall-ray length, in section radii; else in-plane projection
 
 
 @dataclass
@@ -289,7 +290,7 @@ def _wall_points(surface, centre, dirs, radius, normal, on_cap=None):
     inward = np.zeros((k * a, 3)) if on_cap is None else np.repeat(on_cap, a, axis=0)
     cap = np.any(inward != 0, axis=1)
     t, hit = _rays(surface, o + 0.02 * r[:, None] * inward, d, 2.5 * r)
-    ok = hit & (t > 0.4 * r) & (t < 2.5 * r)
+    ok = hit & (t > RAY_WINDOW[0] * r) & (t < RAY_WINDOW[1] * r)
     pts = o + d * np.where(ok, t, r)[:, None]
     redo = ~ok | cap
     if redo.any():
@@ -676,7 +677,8 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
                 dirs.append(sign * np.cross(ed, n_out))
                 tm.append(2.5 * r)
         t, hit = _rays(surface, np.array(o), np.array(dirs), np.array(tm))
-        t = np.where(hit, t, np.array(tm) / 2.5)
+        r_ = np.array(tm) / 2.5
+        t = np.where(hit & (t > RAY_WINDOW[0] * r_) & (t < RAY_WINDOW[1] * r_), t, r_)
         apex = np.array(o) + t[:, None] * np.array(dirs)
         # middle rays along the bisector of the apexes
         mo, md, mt = [], [], []
