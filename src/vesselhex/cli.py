@@ -249,13 +249,33 @@ def cmd_render(args, con: Console) -> int:
 def cmd_synth(args, con: Console) -> int:
     if args.kind != "dissection":
         raise VesselhexError(f"unknown synthetic case {args.kind!r} (available: dissection)")
-    from vesselhex.synth.dissection import DissectionParams, write_dissection
+    from vesselhex.synth.dissection import DissectionParams, generate_dissection, write_dissection
 
     params = DissectionParams(seed=args.seed)
     if args.aspect is not None:
-        params = _replace(params, aspect=args.aspect)
+        if not args.aspect >= 1.0:
+            raise VesselhexError(f"--aspect must be >= 1, got {args.aspect}")
+        params = _replace(params, aspect_range=(min(1.05, args.aspect), args.aspect))
+    if args.span is not None:
+        params = _replace(params, span_range=(min(params.span_range[0], args.span), args.span))
     paths = write_dissection(args.output, params)
-    for p in paths.values():
+    outputs = [str(p) for p in paths.values()]
+    if args.mesh:
+        from vesselhex.dissection import mesh_dissection
+        from vesselhex.io.msh import write_msh
+        from vesselhex.quality import quality_report
+
+        t0 = time.perf_counter()
+        mesh = mesh_dissection(generate_dissection(params), order=args.order, n_el=args.n_el)
+        out = Path(args.output) / "dissection.msh"
+        write_msh(out, mesh, version="4.1", binary=True)
+        outputs.append(str(out))
+        rep = quality_report(mesh)
+        con.say(f"dissection mesh: {mesh.n_cells:,d} hexahedra of order {mesh.order}, {mesh.n_points:,d} nodes, "
+                f"groups {', '.join(mesh.region_names.values())} + {', '.join(mesh.tag_names.values())} "
+                f"({time.perf_counter() - t0:.1f}s)")
+        con.say(f"  scaled Jacobian   {_fmt_quality(rep['scaled_jacobian'])}")
+    for p in outputs:
         con.say(f"wrote {p}")
     return 0
 
@@ -361,7 +381,12 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("kind", help="what to generate: dissection")
     y.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder")
     y.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    y.add_argument("--aspect", type=float, default=None, help="largest true-lumen aspect ratio")
+    y.add_argument("--aspect", type=float, default=None, help="largest true-lumen aspect ratio (default 4)")
+    y.add_argument("--span", type=float, default=None, help="largest false-lumen angular span in degrees (default 270)")
+    y.add_argument("--mesh", action="store_true", help="also mesh both lumina into DIR/dissection.msh "
+                   "(groups true_lumen, false_lumen, their walls and caps)")
+    y.add_argument("--order", "-p", type=int, default=2, help="with --mesh: polynomial order (default 2)")
+    y.add_argument("--n-el", "-n", type=int, default=1, dest="n_el", help="with --mesh: elements per block edge")
     y.set_defaults(func=cmd_synth)
     return ap
 
