@@ -25,3 +25,16 @@ def data_path(*parts: str) -> Path:
 @pytest.fixture
 def shared_data():
     return data_path
+
+
+@pytest.fixture(scope="module")
+def gmsh_api():
+    """The gmsh Python API, initialised once per test module (an outside oracle)."""
+    gmsh = pytest.importorskip("gmsh")
+    started = not gmsh.isInitialized()
+    if started:
+        gmsh.initialize(["-nopopup"])
+    gmsh.option.setNumber("General.Terminal", 0)
+    yield gmsh
+    if started:
+        gmsh.finalize()

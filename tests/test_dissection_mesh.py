@@ -25,16 +25,6 @@ CASES = {
 }
 
 
-@pytest.fixture(scope="module")
-def gmsh_api():
-    gmsh = pytest.importorskip("gmsh")
-    started = not gmsh.isInitialized()
-    if started:
-        gmsh.initialize(["-nopopup"])
-    gmsh.option.setNumber("General.Terminal", 0)
-    yield gmsh
-    if started:
-        gmsh.finalize()
 
 
 @functools.lru_cache(maxsize=None)

@@ -16,18 +16,6 @@ from vesselhex.quality import scaled_jacobian
 VARIANTS = [("4.1", False), ("4.1", True), ("2.2", False), ("2.2", True)]
 
 
-@pytest.fixture(scope="module")
-def gmsh_api():
-    gmsh = pytest.importorskip("gmsh")
-    started = not gmsh.isInitialized()
-    if started:
-        gmsh.initialize()
-    gmsh.option.setNumber("General.Terminal", 0)
-    yield gmsh
-    if started:
-        gmsh.finalize()
-
-
 def _curved(n: int, p: int):
     m = structured_hex_mesh(n, p, warp=0.4, bend=0.2)
     # a volume-changing curved boundary, so the volume is not trivially 1

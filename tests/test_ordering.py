@@ -8,18 +8,6 @@ from vesselhex.errors import OptionError
 from vesselhex.io import ordering as o
 
 
-@pytest.fixture(scope="module")
-def gmsh_api():
-    gmsh = pytest.importorskip("gmsh")
-    started = not gmsh.isInitialized()
-    if started:
-        gmsh.initialize()
-    gmsh.option.setNumber("General.Terminal", 0)
-    yield gmsh
-    if started:
-        gmsh.finalize()
-
-
 @pytest.mark.parametrize("p", range(1, 10))
 def test_gmsh_hex_matches_reference_nodes(gmsh_api, p):
     name, dim, order, nn, ref, _ = gmsh_api.model.mesh.getElementProperties(o.GMSH_HEX_TYPES[p])

@@ -26,6 +26,7 @@ from vesselhex.mesh.generate import generate_mesh
 from vesselhex.pipeline import DEFAULT_LEVEL, mesh_skeleton
 from vesselhex.skeleton import synthetic as S
 from vesselhex.skeleton.readers import read_skeleton
+from oracles import vtk_scaled_jacobian
 
 gmsh = pytest.importorskip("gmsh")
 
@@ -35,15 +36,6 @@ N_ELS = (1, 2, 4)
 
 
 # ---------------------------------------------------------------- helpers
-@pytest.fixture(scope="module")
-def gmsh_api():
-    started = not gmsh.isInitialized()
-    if started:
-        gmsh.initialize(["-nopopup"])
-    gmsh.option.setNumber("General.Terminal", 0)
-    yield gmsh
-    if started:
-        gmsh.finalize()
 
 
 def synth_skeleton(case: int):
@@ -173,24 +165,6 @@ def test_synthaorta_case1_quality_p1_n8():
 
 
 # ---------------------------------------------------------------- 3. quality vs VTK and gmsh
-def vtk_scaled_jacobian(points: np.ndarray, hex8: np.ndarray) -> np.ndarray:
-    vtk = pytest.importorskip("vtk")
-    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray, vtk_to_numpy
-
-    ug = vtk.vtkUnstructuredGrid()
-    pts = vtk.vtkPoints()
-    pts.SetData(numpy_to_vtk(np.ascontiguousarray(points, float), deep=True))
-    ug.SetPoints(pts)
-    ca = vtk.vtkCellArray()
-    off = np.arange(0, 8 * len(hex8) + 1, 8, dtype=np.int64)
-    ca.SetData(numpy_to_vtkIdTypeArray(off, deep=True),
-               numpy_to_vtkIdTypeArray(np.ascontiguousarray(hex8, np.int64).ravel(), deep=True))
-    ug.SetCells(vtk.VTK_HEXAHEDRON, ca)
-    f = vtk.vtkMeshQuality()
-    f.SetInputData(ug)
-    f.SetHexQualityMeasureToScaledJacobian()
-    f.Update()
-    return vtk_to_numpy(f.GetOutput().GetCellData().GetArray("Quality")).copy()
 
 
 def test_linear_scaled_jacobian_equals_vtk_on_pipeline_mesh():

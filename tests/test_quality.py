@@ -11,28 +11,12 @@ from vesselhex.errors import InputError, OptionError
 from vesselhex.io import ordering as o
 from vesselhex.io.msh import write_msh
 from vesselhex.io.readers import read_hex_mesh
+from oracles import vtk_scaled_jacobian
 
 CUBE = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
                  [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
 
 
-def vtk_scaled_jacobian(points: np.ndarray, hex8: np.ndarray) -> np.ndarray:
-    vtk = pytest.importorskip("vtk")
-    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray, vtk_to_numpy
-    ug = vtk.vtkUnstructuredGrid()
-    pts = vtk.vtkPoints()
-    pts.SetData(numpy_to_vtk(np.ascontiguousarray(points, float), deep=True))
-    ug.SetPoints(pts)
-    ca = vtk.vtkCellArray()
-    off = np.arange(0, 8 * len(hex8) + 1, 8, dtype=np.int64)
-    ca.SetData(numpy_to_vtkIdTypeArray(off, deep=True),
-               numpy_to_vtkIdTypeArray(np.ascontiguousarray(hex8, np.int64).ravel(), deep=True))
-    ug.SetCells(vtk.VTK_HEXAHEDRON, ca)
-    f = vtk.vtkMeshQuality()
-    f.SetInputData(ug)
-    f.SetHexQualityMeasureToScaledJacobian()
-    f.Update()
-    return vtk_to_numpy(f.GetOutput().GetCellData().GetArray("Quality")).copy()
 
 
 @pytest.mark.parametrize("noise", [0.05, 0.2, 0.5])
@@ -65,16 +49,6 @@ def test_synthaorta_verdict(ref, smin, smed):
     np.testing.assert_allclose(sj, vtk_scaled_jacobian(m.points, hex8), atol=1e-9)
 
 
-@pytest.fixture(scope="module")
-def gmsh_api():
-    gmsh = pytest.importorskip("gmsh")
-    started = not gmsh.isInitialized()
-    if started:
-        gmsh.initialize()
-    gmsh.option.setNumber("General.Terminal", 0)
-    yield gmsh
-    if started:
-        gmsh.finalize()
 
 
 @pytest.mark.parametrize("p", [1, 2, 3, 4])

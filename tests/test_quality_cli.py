@@ -18,6 +18,7 @@ from meshfactory import structured_hex_mesh
 from vesselhex.cli import main
 from vesselhex.io.msh import write_msh
 from vesselhex.io.vtu import write_vtu
+from oracles import vtk_scaled_jacobian
 
 QUALITY_LINE = re.compile(r"(scaled Jacobian|minJ/maxJ)\s+min (\S+)\s+5% (\S+)\s+median (\S+)\s+"
                           r"invalid \(<= 0\) (\d+)")
@@ -57,25 +58,6 @@ def rounded(summary: dict) -> dict:
             "median": round(summary["median"], 3), "n_invalid": summary["n_invalid"]}
 
 
-def vtk_scaled_jacobian(points: np.ndarray, hex8: np.ndarray) -> np.ndarray:
-    """VTK's vtkMeshQuality (Verdict scaled Jacobian) of linear hexahedra (ne, 8) in VTK order."""
-    vtk = pytest.importorskip("vtk")
-    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray, vtk_to_numpy
-
-    ug = vtk.vtkUnstructuredGrid()
-    pts = vtk.vtkPoints()
-    pts.SetData(numpy_to_vtk(np.ascontiguousarray(points, dtype=np.float64), deep=True))
-    ug.SetPoints(pts)
-    ca = vtk.vtkCellArray()
-    off = np.arange(0, 8 * len(hex8) + 1, 8, dtype=np.int64)
-    ca.SetData(numpy_to_vtkIdTypeArray(off, deep=True),
-               numpy_to_vtkIdTypeArray(np.ascontiguousarray(hex8, dtype=np.int64).ravel(), deep=True))
-    ug.SetCells(vtk.VTK_HEXAHEDRON, ca)
-    f = vtk.vtkMeshQuality()
-    f.SetInputData(ug)
-    f.SetHexQualityMeasureToScaledJacobian()
-    f.Update()
-    return vtk_to_numpy(f.GetOutput().GetCellData().GetArray("Quality")).copy()
 
 
 def png_stats(path: Path) -> tuple[tuple[int, int], float, int, np.ndarray]:

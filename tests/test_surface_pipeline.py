@@ -56,15 +56,6 @@ def tmpdir_str(tmp_path_factory):
     return str(tmp_path_factory.mktemp("surface_pipeline"))
 
 
-@pytest.fixture(scope="module")
-def gmsh_api():
-    started = not gmsh.isInitialized()
-    if started:
-        gmsh.initialize(["-nopopup"])
-    gmsh.option.setNumber("General.Terminal", 0)
-    yield gmsh
-    if started:
-        gmsh.finalize()
 
 
 def gmsh_quality_and_volume(api, path, p: int) -> tuple[np.ndarray, float]:
