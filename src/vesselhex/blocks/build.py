@@ -47,6 +47,9 @@ class BlockOptions:
     merge:       bifurcations joined by a branch shorter than merge x (sum of their smallest branch
                  radii, merge_by="branch", or of their own radii, "point") are meshed as one
                  junction of higher degree: their openings overlap (0 disables merging).
+    sharp:       junctions whose two closest branches diverge by less than this angle (deg) are
+                 centred further towards the carina (0 disables);
+    carina:      ... that far (in branch radii) before the carina.
     inlet:       skeleton point id of the inlet terminal (default: the terminal of largest radius,
                  or the one named "inlet" in the skeleton).
     """
@@ -57,6 +60,8 @@ class BlockOptions:
     min_gap: float = 0.35
     merge: float = 1.5
     merge_by: str = "branch"
+    sharp: float = 50.0
+    carina: float = 1.5
     inlet: int | None = None
 
     def check(self) -> None:
@@ -253,6 +258,100 @@ def _hubs(sk: Skeleton, paths: list[np.ndarray], opt):
     return P, R, deg_ext, new_paths, [hubs[k] for k in sorted(hubs)]
 
 
+def _hub_frame(P: np.ndarray, R: np.ndarray, paths: list, hub: dict) -> dict:
+    """Reference direction d, unit branch directions u, their angles around d and ccw order.
+
+    A branch's direction is taken towards its point 2.5 branch radii beyond the hub (or its first
+    point outside a merged cluster, if further): dense skeletons wiggle near a junction, and the
+    immediate neighbours can point well away from where the branches go."""
+    X = P[hub["point"]]
+    u = np.empty((len(hub["out"]), 3))
+    for slot, (b, end) in hub["branch_end"].items():
+        seq = paths[b] if end == 0 else paths[b][::-1]
+        pts = P[seq]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        first = float(np.linalg.norm(P[hub["out"][slot]] - X))
+        target = max(hub["prefix"].get(slot, 0.0) + 2.5 * float(R[hub["out"][slot]]), first)
+        target = min(target, s[-1])
+        j = int(np.clip(np.searchsorted(s, target) - 1, 0, len(s) - 2))
+        w = (target - s[j]) / max(s[j + 1] - s[j], 1e-300)
+        u[slot] = pts[j] * (1 - w) + pts[j + 1] * w - X
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    d = _reference_direction(u)
+    w = u - (u @ d)[:, None] * d
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    b2 = np.cross(d, w[0])
+    ang = np.arctan2(w @ b2, w @ w[0]) % (2 * np.pi)
+    ang[0] = 0.0
+    return dict(X=X.copy(), d=d, u=u, w=w, order=np.argsort(ang, kind="stable"), ang=ang)
+
+
+def _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt):
+    """Move the centre of sharp junctions towards the carina.
+
+    Where two branches leave a junction at a small angle (sector < opt.sharp degrees around d),
+    the crotch between them is deep and the half-tube there would be a thin wedge. The junction is
+    then centred at X' = X + s b on the bisector b of that sector, s = (distance from X to the
+    wall along b) - opt.carina x (their mean radius): seen from X' the two branches diverge at a
+    wide angle. The other branches run through X to X' (no section before they reach X)."""
+    if opt.sharp <= 0:
+        return P, R, deg
+    newP, newR = [P], [R]
+    n = len(P)
+    for hub in hubs:
+        f = _hub_frame(P, R, paths, hub)
+        order = [int(k) for k in f["order"]]
+        sect = [((f["ang"][order[(k + 1) % len(order)]] - f["ang"][order[k]]) % (2 * np.pi), k)
+                for k in range(len(order))]
+        sector, k = min(sect)
+        if np.degrees(sector) >= opt.sharp:
+            continue
+        si, sj = order[k], order[(k + 1) % len(order)]
+        phi = f["ang"][si] + 0.5 * sector
+        b0 = f["w"][0]
+        b1 = np.cross(f["d"], b0)
+        bis = np.cos(phi) * b0 + np.sin(phi) * b1
+        X = f["X"]
+        r_d = 0.5 * float(R[hub["out"][si]] + R[hub["out"][sj]])
+        reach = 20.0 * max(r_d, float(R[hub["point"]]))
+        t, hit = _rays(surface, X[None], bis[None], np.array([reach]))
+        if not hit[0]:
+            continue
+        shift = float(t[0]) - opt.carina * r_d
+        if shift < 0.2 * r_d:
+            continue
+        Xn = X + shift * bis
+        idx = n
+        n += 1
+        newP.append(Xn[None])
+        newR.append(np.array([R[hub["point"]]]))
+        old = hub["point"]
+        for slot, (b, end) in hub["branch_end"].items():
+            path = paths[b]
+            if slot in (si, sj):  # the diverging branches now start at X'
+                path = path.copy()
+                if end == 0:
+                    path[0] = idx
+                else:
+                    path[-1] = idx
+            else:  # the others run on through the old centre to X'
+                path = np.concatenate([[idx], path]) if end == 0 else np.concatenate([path, [idx]])
+                hub["prefix"][slot] = hub["prefix"].get(slot, 0.0) + shift
+            paths[b] = path
+        hub["point"] = idx
+        hub["advanced_from"] = int(old)
+    if n == len(P):
+        return P, R, deg
+    P = np.concatenate(newP)
+    R = np.concatenate(newR)
+    deg2 = np.concatenate([deg, np.zeros(n - len(deg), dtype=deg.dtype)])
+    for hub in hubs:
+        deg2[hub["point"]] = max(deg2[hub["point"]], len(hub["out"]))
+        if "advanced_from" in hub:
+            deg2[hub["advanced_from"]] = 2
+    return P, R, deg2
+
+
 def _branch_radii(R: np.ndarray, path: np.ndarray, deg: np.ndarray) -> np.ndarray:
     """Radii along a branch; at a bifurcation end the branch keeps its own radius (the smaller of
     the junction's and its neighbour's), as the convolution surface does (junction_radius="branch")."""
@@ -318,6 +417,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     nbrs = sk.neighbours()
     paths = branch_paths(sk)
     P, R, deg, paths, hubs = _hubs(sk, paths, opt)
+    P, R, deg = _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt)
     lines = [Polyline(P[p], _branch_radii(R, p, deg)) for p in paths]
     for hub in hubs:  # a merged cluster's branches start inside it: no section before they leave it
         for slot, (b, end) in hub["branch_end"].items():
@@ -326,15 +426,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     # --- junction frames: reference direction d and the angular order of the branches around it
     jinfo = []
     for hub in hubs:
-        u = P[hub["out"]] - P[hub["point"]]
-        u /= np.linalg.norm(u, axis=1, keepdims=True)
-        d = _reference_direction(u)
-        w = u - (u @ d)[:, None] * d
-        w /= np.linalg.norm(w, axis=1, keepdims=True)
-        b2 = np.cross(d, w[0])
-        ang = np.arctan2(w @ b2, w @ w[0]) % (2 * np.pi)
-        ang[0] = 0.0
-        hub.update(X=P[hub["point"]].copy(), d=d, u=u, order=np.argsort(ang, kind="stable"), ang=ang)
+        hub.update(_hub_frame(P, R, paths, hub))
         jinfo.append(hub)
 
     # --- clearance: distance from each junction to its branches' first sections
