@@ -12,6 +12,8 @@ import time
 from typing import Callable
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
 
 from vesselhex.blocks.structure import FACE_INTERIOR, BlockStructure
 from vesselhex.implicit.projection import directional_project
@@ -20,6 +22,7 @@ from vesselhex.implicit.base import ImplicitSurface
 from vesselhex.mesh.distribution import Distribution, EdgeDistributions, edge_parameters
 from vesselhex.mesh.hexmesh import HexMesh
 from vesselhex.mesh.tfi import edge_linear, edge_quadratic, hex_interior_kji, quad_coons, quad_parameters
+from vesselhex.quality import jacobian_extremes
 from vesselhex.mesh.topology import (
     FACE_AXIS,
     FACE_INWARD,
@@ -32,6 +35,11 @@ from vesselhex.mesh.topology import (
 
 ProgressFn = Callable[[str, float], None]
 
+# Blocks whose worst element has (min det J / max det J at its nodes) below RELAX_RATIO, and
+# RELAX_LAYERS layers of blocks around them, get their interior nodes re-placed by the harmonic
+# extension of the wall displacement (see _extend_wall_displacement).
+RELAX_RATIO = 0.3
+RELAX_LAYERS = 1
 CHUNK_NODES = 2_000_000  # block nodes per chunk (bounds the float temporaries to ~100 MB)
 PHASES = ("topology", "edges", "faces", "projection", "interiors", "connectivity")
 
@@ -125,15 +133,18 @@ def generate_mesh(
     report("edges", 1.0)
 
     # --- faces
+    ids = block_node_ids(topo, n)  # (nb, n, n, n) [b, i, j, k]
     if n > 2:
         _faces(topo, lay, epts, tpar, points, report)
         _project_wall_faces(topo, lay, vscale, epts, tpar, points, proj, report)
 
     # --- block interiors and connectivity
     report("interiors", 0.0)
-    ids = block_node_ids(topo, n)  # (nb, n, n, n) [b, i, j, k]
     _interiors(topo, ids, tpar, points, report)
     cells, cell_block, bfaces, bface_tag = _connectivity(topo, ids, blocks, order, n_el, report)
+    if n > 2 and np.any(topo.face_wall):
+        straight = lambda: _straight_points(topo, lay, verts, tpar, ids)  # noqa: E731
+        _extend_wall_displacement(topo, ids, cells, bfaces, points, straight, order, n_el)
     return HexMesh(
         points=points,
         cells=cells,
@@ -309,6 +320,91 @@ def _interiors(topo, ids_all, tpar, points, report) -> None:
             points[start: start + sel.size * m**3].T[...] = x.reshape(3, -1)
             report("interiors", min(1.0, (b0 + sel.size) / nb))
     report("interiors", 1.0)
+
+
+def _straight_points(topo, lay, verts, tpar, ids) -> np.ndarray:
+    """(N, 3) node positions of the uncurved mesh: straight edges, Coons faces, TFI interiors."""
+    out = np.empty((lay.n_nodes, 3))
+    out[: topo.n_used_vertices] = verts[topo.vertex_ids]
+    epts = edge_linear(verts[topo.edges[:, 0]], verts[topo.edges[:, 1]], tpar)
+    out[lay.edge_base: lay.face_base] = epts[:, 1:-1].reshape(-1, 3)
+    quiet = lambda phase, fraction: None  # noqa: E731
+    _faces(topo, lay, epts, tpar, out, quiet)
+    _interiors(topo, ids, tpar, out, quiet)
+    return out
+
+
+def _grid_pairs(p: int) -> np.ndarray:
+    """(k, 2) local node columns of grid neighbours inside one tensor cell (i fastest)."""
+    idx = np.arange((p + 1) ** 3).reshape(p + 1, p + 1, p + 1)  # [k, j, i]
+    return np.concatenate([np.stack([idx[:, :, :-1].ravel(), idx[:, :, 1:].ravel()], 1),
+                           np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1),
+                           np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1)])
+
+
+def _extend_wall_displacement(topo, ids, cells, bfaces, points, straight, p, n_el) -> int:
+    """Re-place the interior nodes of badly shaped blocks next to the wall (in place in points).
+
+    The hex TFI takes a wall face's displacement (curved wall minus its straight-sided version) to
+    zero across one block. Where the wall is concave and the block thin (junction saddles), the
+    displaced wall then comes as close to the opposite block face as the block is thick and the
+    elements fold, at any order and refinement. Here the displacement d = x - x_straight is
+    instead extended into the blocks around such places harmonically in physical space
+    (graph Laplacian with weights 1 / |edge|^2 of the straight mesh), so it decays over the length
+    of the wall's bump rather than over the block's thickness. Wall and cap nodes, and nodes
+    shared with blocks outside the region, keep their positions; the mesh boundary, hence the
+    volume, is unchanged. Returns the number of moved nodes.
+    """
+    nb = topo.n_blocks
+    per = n_el**3
+    _, dmin, dmax = jacobian_extremes((points, cells, p))
+    ratio = _ratio(dmin, dmax).reshape(nb, per).min(axis=1)
+    flagged = ratio < RELAX_RATIO
+    if not flagged.any():
+        return 0
+    region = flagged.copy()
+    for _ in range(RELAX_LAYERS):
+        mark = np.zeros(topo.n_vertices_total, dtype=bool)
+        mark[topo.block_corners[region]] = True
+        region = mark[topo.block_corners].any(axis=1)
+    rcells = cells.reshape(nb, per, -1)[region].reshape(-1, cells.shape[1])
+    nodes = np.unique(rcells)
+    fixed = np.zeros(points.shape[0], dtype=bool)
+    fixed[bfaces.ravel()] = True
+    fixed[cells.reshape(nb, per, -1)[~region].ravel()] = True
+    free = nodes[~fixed[nodes]]
+    if free.size == 0:
+        return 0
+    lin = straight()
+    pl = _grid_pairs(p)
+    pairs = np.sort(np.concatenate([rcells[:, pl[:, 0]].reshape(-1, 1), rcells[:, pl[:, 1]].reshape(-1, 1)], 1), 1)
+    pairs = np.unique(pairs, axis=0)
+    loc = np.full(points.shape[0], -1, dtype=np.int64)
+    loc[nodes] = np.arange(nodes.size)
+    a, b = loc[pairs[:, 0]], loc[pairs[:, 1]]
+    w = 1.0 / np.maximum(np.sum((lin[pairs[:, 0]] - lin[pairs[:, 1]]) ** 2, axis=1), 1e-300)
+    k = nodes.size
+    W = sp.coo_matrix((np.concatenate([w, w]), (np.concatenate([a, b]), np.concatenate([b, a]))), shape=(k, k)).tocsr()
+    L = sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W
+    isf = ~fixed[nodes]
+    fi, bi = np.flatnonzero(isf), np.flatnonzero(~isf)
+    d = points[nodes] - lin[nodes]
+    rhs = -(L[fi][:, bi] @ d[bi])
+    d_free = splu(L[fi][:, fi].tocsc()).solve(np.ascontiguousarray(rhs))
+    moved = nodes[fi]
+    old = points[moved].copy()
+    points[moved] = lin[moved] + d_free
+    _, dmin2, dmax2 = jacobian_extremes((points, rcells, p))
+    if _ratio(dmin2, dmax2).min() <= ratio[region].min():
+        points[moved] = old
+        return 0
+    return int(moved.size)
+
+
+def _ratio(dmin: np.ndarray, dmax: np.ndarray) -> np.ndarray:
+    """min det J / max det J per element (-1 where max det J <= 0)."""
+    ok = dmax > 0
+    return np.where(ok, dmin / np.where(ok, dmax, 1.0), -1.0)
 
 
 def _connectivity(topo, ids, blocks, p, n_el, report):
