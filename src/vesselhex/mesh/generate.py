@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import splu
+from scipy.sparse.linalg import cg
 
 from vesselhex.blocks.structure import FACE_INTERIOR, BlockStructure
 from vesselhex.implicit.projection import directional_project
@@ -38,8 +38,9 @@ ProgressFn = Callable[[str, float], None]
 # Blocks whose worst element has (min det J / max det J at its nodes) below RELAX_RATIO, and
 # RELAX_LAYERS layers of blocks around them, get their interior nodes re-placed by the harmonic
 # extension of the wall displacement (see _extend_wall_displacement).
-RELAX_RATIO = 0.3
+RELAX_RATIO = 0.1
 RELAX_LAYERS = 1
+RELAX_RTOL, RELAX_MAXITER = 1e-6, 2000  # conjugate gradients on the extension (Jacobi preconditioned)
 CHUNK_NODES = 2_000_000  # block nodes per chunk (bounds the float temporaries to ~100 MB)
 PHASES = ("topology", "edges", "faces", "projection", "interiors", "connectivity")
 
@@ -390,7 +391,12 @@ def _extend_wall_displacement(topo, ids, cells, bfaces, points, straight, p, n_e
     fi, bi = np.flatnonzero(isf), np.flatnonzero(~isf)
     d = points[nodes] - lin[nodes]
     rhs = -(L[fi][:, bi] @ d[bi])
-    d_free = splu(L[fi][:, fi].tocsc()).solve(np.ascontiguousarray(rhs))
+    A = L[fi][:, fi].tocsr()
+    jac = 1.0 / A.diagonal()
+    M = sp.linalg.LinearOperator(A.shape, matvec=lambda v: jac * v, dtype=np.float64)
+    d_free = np.empty((fi.size, 3))
+    for c in range(3):  # CG from the TFI displacement (sparse LU fills in badly on 3-D grids)
+        d_free[:, c] = cg(A, rhs[:, c], x0=d[fi, c], rtol=RELAX_RTOL, maxiter=RELAX_MAXITER, M=M)[0]
     moved = nodes[fi]
     old = points[moved].copy()
     points[moved] = lin[moved] + d_free
