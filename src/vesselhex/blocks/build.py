@@ -47,6 +47,8 @@ class BlockOptions:
     merge:       bifurcations joined by a branch shorter than merge x (sum of their smallest branch
                  radii, merge_by="branch", or of their own radii, "point") are meshed as one
                  junction of higher degree: their openings overlap (0 disables merging).
+    junction_layers: block layers per half-tube of a junction, 2 (the paper's) or 4 (an extra
+                 half-section on each side: shorter blocks along the sweep);
     sharp:       junctions whose two closest branches diverge by less than this angle (deg) are
                  centred further towards the carina (0 disables);
     carina:      ... that far (in branch radii) before the carina.
@@ -60,6 +62,7 @@ class BlockOptions:
     min_gap: float = 0.35
     merge: float = 1.5
     merge_by: str = "branch"
+    junction_layers: int = 2
     sharp: float = 50.0
     carina: float = 1.5
     inlet: int | None = None
@@ -506,7 +509,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     # --- junction blocks
     for jn, info in enumerate(jinfo):
         jv, jh = _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2,
-                                  sec_rad, R, nv)
+                                  sec_rad, R, nv, layers=opt.junction_layers)
         vertices.append(jv)
         scale.append(np.full(len(jv), float(R[info["point"]])))
         nv += len(jv)
@@ -808,8 +811,9 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
             break
 
 
-def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2, sec_rad, R, v0):
-    """Vertices (new) and 36 hexes of one bifurcation."""
+def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2, sec_rad, R, v0,
+                     layers: int = 2):
+    """Vertices (new) and hexes of one junction: 12 (layers=2) or 24 (layers=4) per branch."""
     d = info["d"]
     Xp = info["X"]
     slots = [int(s) for s in info["order"]]  # ccw around d
@@ -855,6 +859,7 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
         return float(np.arctan2(v @ b1, v @ b0))
 
     nh = len(slots)
+    mids_ids = []
     for k in range(nh):
         kn = (k + 1) % nh
         hi = halves[(k, +1)]
@@ -890,8 +895,53 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
         new_v.append(own)
         mid = np.concatenate([ref_ids, nxt + np.arange(6)])
         nxt += 6
-        H.append(np.concatenate([hi[T.HALF_QUADS], mid[T.HALF_QUADS]], axis=1))
-        H.append(np.concatenate([mid[T.HALF_QUADS], hj[T.HALF_QUADS]], axis=1))
+        mids_ids.append(mid)
+    allv = sec_v.reshape(-1, 3)
+    if layers == 2:
+        for k in range(nh):
+            kn = (k + 1) % nh
+            H.append(np.concatenate([halves[(k, +1)][T.HALF_QUADS], mids_ids[k][T.HALF_QUADS]], axis=1))
+            H.append(np.concatenate([mids_ids[k][T.HALF_QUADS], halves[(kn, -1)][T.HALF_QUADS]], axis=1))
+        return np.concatenate(new_v), np.concatenate(H)
+    # four layers per half-tube: an intermediate half-section halfway between each branch's
+    # half-section and the middle section (shorter blocks along the sweep at concave saddles)
+    newpos = np.concatenate(new_v)
+
+    def pos(ids):
+        ids = np.asarray(ids)
+        return np.where((ids < v0)[:, None], allv[np.minimum(ids, len(allv) - 1)],
+                        newpos[np.clip(ids - v0, 0, len(newpos) - 1)])
+
+    def on_wall(x, scale):
+        pr = surface.project(x, scale=np.full(len(x), scale))
+        return np.where(pr.converged[:, None], pr.points, x)
+
+    inter = {}
+    for k in range(nh):
+        sec = secs[k]
+        r_k = float(sec_rad[sec])
+        dia = pos(halves[(k, +1)][T.HALF_DIAMETER])
+        dmid = 0.5 * (dia + ref)
+        ends = on_wall(dmid[[0, 4]], r_k)
+        C = dmid[2]
+        dnodes = np.array([ends[0], C + T.F_MID * (ends[0] - C), C, C + T.F_MID * (ends[1] - C), ends[1]])
+        new_v.append(dnodes)
+        d_ids = nxt + np.arange(5)
+        nxt += 5
+        for side, mk in ((+1, k), (-1, (k - 1) % nh)):
+            half = halves[(k, side)]
+            m_ids = mids_ids[mk]
+            wq = on_wall(0.5 * (pos(half[[T.W1, T.W2, T.W3]]) + pos(m_ids[[T.W1, T.W2, T.W3]])), r_k)
+            W1, W2, W3 = wq
+            tq = np.array([C + T.F_CORNER * (W3 - C), C + T.F_MID * (W2 - C), C + T.F_CORNER * (W1 - C)])
+            new_v.append(np.concatenate([tq, wq]))
+            inter[(k, side)] = np.concatenate([d_ids, nxt + np.arange(6)])
+            nxt += 6
+    for k in range(nh):
+        kn = (k + 1) % nh
+        seq = [halves[(k, +1)], inter[(k, +1)], mids_ids[k], inter[(kn, -1)], halves[(kn, -1)]]
+        for a, b in zip(seq[:-1], seq[1:]):
+            H.append(np.concatenate([a[T.HALF_QUADS], b[T.HALF_QUADS]], axis=1))
     return np.concatenate(new_v), np.concatenate(H)
 
 
