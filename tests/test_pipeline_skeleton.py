@@ -23,7 +23,7 @@ from vesselhex.io.msh import write_msh
 from vesselhex.io.ordering import GMSH_HEX_TYPES, tensor_to_vtk_hex
 from vesselhex.io.vtu import write_vtu
 from vesselhex.mesh.generate import generate_mesh
-from vesselhex.pipeline import DEFAULT_LEVEL, mesh_skeleton
+from vesselhex.pipeline import build_and_mesh, DEFAULT_LEVEL, mesh_skeleton
 from vesselhex.skeleton import synthetic as S
 from vesselhex.skeleton.readers import read_skeleton
 from oracles import vtk_scaled_jacobian
@@ -102,6 +102,7 @@ def polygon_factor(blocks) -> float:
 
 
 SKELETONS = {
+    "aortic_arch": lambda: S.aortic_arch(),
     "straight": lambda: S.straight(radius=1.0, length=5.0),
     "bifurcation": lambda: S.bifurcation(),
     "T_90": lambda: S.bifurcation(90, 90),
@@ -203,10 +204,13 @@ def wall_residuals(mesh, surface) -> np.ndarray:
     return np.abs(v) / np.linalg.norm(g, axis=1) / surface.local_radius(x)
 
 
-@pytest.mark.parametrize("key", ["bifurcation", pytest.param("synth_1", marks=pytest.mark.shared_data)])
+@pytest.mark.parametrize("key", ["bifurcation", "aortic_arch",
+                                 pytest.param("synth_1", marks=[pytest.mark.shared_data, SYNTHAORTA_GAP])])
 def test_wall_nodes_on_convolution_surface(key):
-    _, surface, blocks = surface_and_blocks(key)
-    mesh = generate_mesh(blocks, surface, order=2, n_el=2)
+    sk, surface, _ = surface_and_blocks(key)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, mesh, _ = build_and_mesh(sk, surface, 2, 2)
     r = wall_residuals(mesh, surface)
     assert r.size > 0 and np.all(np.isfinite(r))
     print(f"{key}: {r.size} wall nodes, max |F - c| / |grad F| = {r.max():.2e} local radii")
@@ -295,7 +299,11 @@ FAMILY = ["T_90", "sharp_Y_20", "ratio_0.3", "ratio_1", "straight_ahead_3_70", "
 
 @pytest.mark.parametrize("key", FAMILY)
 def test_bifurcation_family(gmsh_api, tmp_path, key):
-    _, surface, blocks = surface_and_blocks(key)
+    # the product's automatic path: block variants are tried until the mesh is valid
+    sk, surface, _ = surface_and_blocks(key)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        blocks, mesh, info = build_and_mesh(sk, surface, 2, 2)
     V, H = blocks.vertices, blocks.hexes
     cj = checks.corner_jacobians(V, H)
     assert cj.min() > 0, f"{key}: {int((cj <= 0).any(axis=1).sum())} blocks with corner Jacobian <= 0 (min {cj.min():.3g})"
@@ -309,10 +317,10 @@ def test_bifurcation_family(gmsh_api, tmp_path, key):
     assert checks.boundary_euler(H, blocks.face_tags) == 2
     assert len(blocks.cap_names) == 3
 
-    mesh = generate_mesh(blocks, surface, order=2, n_el=2)
     path = tmp_path / f"{key}.msh"
     write_msh(path, mesh, binary=True)
     q = gmsh_min_det_jac(gmsh_api, path)
+    print(f"{key}: block variant {info['variant']} of those tried {info['tried']}")
     v_mesh = gmsh_volume(gmsh_api, path, 2)
     v_blocks = checks.block_volume(V, H)
     f = polygon_factor(blocks)

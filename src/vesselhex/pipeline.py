@@ -6,6 +6,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import resource
 import time
 from contextlib import contextmanager
@@ -93,14 +94,71 @@ def mesh_skeleton(skeleton: Skeleton, order: int = 2, n_el: int = 2, level: floa
     return _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, timer)
 
 
+def block_variants(options: BlockOptions | None) -> list[BlockOptions]:
+    """The block-structure variants tried in turn until the mesh is valid: the given options,
+    then four-layer junction half-tubes, then the other way of handling close bifurcations."""
+    base = options or BlockOptions()
+    alt_merge = dataclasses.replace(base, merge=0.0) if base.merge > 0 else dataclasses.replace(base, merge=1.5)
+    out = [base, dataclasses.replace(base, junction_layers=4 if base.junction_layers == 2 else 2), alt_merge,
+           dataclasses.replace(alt_merge, junction_layers=4 if base.junction_layers == 2 else 2)]
+    return out
+
+
+def mesh_validity(mesh: HexMesh) -> tuple[int, float]:
+    """(number of elements with a non-positive Jacobian, min scaled Jacobian), sampled at the nodes
+    and, for curved elements, also at Gauss points."""
+    from vesselhex.quality import scaled_jacobian
+
+    sj = scaled_jacobian(mesh)
+    if mesh.order > 1:
+        sj = np.minimum(sj, scaled_jacobian(mesh, samples="gauss"))
+    return int(np.count_nonzero(~(sj > 0))), float(sj.min()) if sj.size else 1.0
+
+
+def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=None, timer=None,
+                   terminal_planes=None, auto: bool = True):
+    """Block structure + mesh; with `auto`, further block variants (block_variants) are tried while
+    the mesh has invalid elements, and the best one is kept.
+    Returns (blocks, mesh, info) with info {"variant": index, "tried": [(invalid, min SJ), ...]}."""
+    from vesselhex.errors import MeshingError
+
+    timer = timer or Timer()
+    variants = block_variants(block_options) if auto else [block_options or BlockOptions()]
+    best, tried, last_error = None, [], None
+    for k, opt in enumerate(variants):
+        try:
+            with timer("blocks"):
+                blocks = build_blocks(skeleton, surface, opt, terminal_planes=terminal_planes)
+            with timer("mesh"):
+                mesh = generate_mesh(blocks, surface, order=order, n_el=n_el, progress=progress)
+        except MeshingError as exc:
+            tried.append((None, None))
+            last_error = exc
+            continue
+        with timer("quality"):
+            bad, qmin = mesh_validity(mesh)
+        tried.append((bad, qmin))
+        if best is None or (bad, -qmin) < (best[0], -best[1]):
+            best = (bad, qmin, k, blocks, mesh)
+        if bad == 0:
+            break
+    if best is None:
+        raise last_error
+    bad, qmin, k, blocks, mesh = best
+    if bad:
+        import warnings
+
+        warnings.warn(f"{bad} element(s) with a non-positive Jacobian remain (min scaled Jacobian {qmin:.3g}) "
+                      f"after trying {len(tried)} block variants", stacklevel=2)
+    return blocks, mesh, {"variant": k, "tried": tried}
+
+
 def _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, timer, caps=None,
                    triangles=None) -> Result:
-    with timer("blocks"):
-        blocks = build_blocks(skeleton, surface, block_options)
-    with timer("mesh"):
-        mesh = generate_mesh(blocks, surface, order=order, n_el=n_el, progress=progress)
+    blocks, mesh, info = build_and_mesh(skeleton, surface, order, n_el, block_options, progress, timer)
     with timer("quality"):
         report = quality_report(mesh)
+    report["block_variant"] = info
     return Result(skeleton=skeleton, surface=surface, blocks=blocks, mesh=mesh, report=report,
                   timings=timer.t, caps=caps or [], triangles=triangles)
 

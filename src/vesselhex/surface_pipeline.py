@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from vesselhex.blocks.build import BlockOptions, build_blocks
+from vesselhex.blocks.build import BlockOptions
 from vesselhex.errors import InputError, OptionError
 from vesselhex.skeleton.graph import Skeleton
 
@@ -80,8 +80,7 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
     stages read, skeleton, sdf, blocks, mesh, quality (seconds).
     """
     from vesselhex.implicit.sdf import SignedDistanceSurface
-    from vesselhex.mesh.generate import generate_mesh
-    from vesselhex.pipeline import Result, Timer, check_order
+    from vesselhex.pipeline import Result, Timer, build_and_mesh, check_order
     from vesselhex.quality import quality_report
 
     check_order(order, n_el)
@@ -106,12 +105,11 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
         sdf = SignedDistanceSurface.from_prepared(ps)
     planes = {t: (np.asarray(ps.caps[c].centre, float), np.asarray(ps.caps[c].normal, float))
               for c, t in cap_term.items()}
-    with timer("blocks"):
-        blocks = build_blocks(sk, sdf, opt, terminal_planes=planes or None)
-    with timer("mesh"):
-        mesh = generate_mesh(blocks, sdf, order=order, n_el=n_el, progress=progress)
+
+    blocks, mesh, info = build_and_mesh(sk, sdf, order, n_el, opt, progress, timer, terminal_planes=planes or None)
     with timer("quality"):
         report = quality_report(mesh)
+    report["block_variant"] = info
     return Result(skeleton=sk, surface=sdf, blocks=blocks, mesh=mesh, report=report, timings=timer.t,
                   caps=ps.caps, triangles=(ps.V, ps.F))
 

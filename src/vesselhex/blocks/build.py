@@ -396,11 +396,17 @@ def _wall_points(surface, centre, dirs, radius, normal, on_cap=None):
     pts = o + d * np.where(ok, t, r)[:, None]
     redo = ~ok | cap
     if redo.any():
-        proj = surface.project(pts[redo], scale=r[redo], plane_normal=nrm[redo])
-        pts[redo] = proj.points
-        if not np.all(proj.converged):
-            raise MeshingError(f"{int((~proj.converged).sum())} cross-section wall point(s) could not be placed "
-                               f"on the surface (near {np.round(proj.points[~proj.converged][0], 3).tolist()})")
+        idx = np.flatnonzero(redo)
+        proj = surface.project(pts[idx], scale=r[idx], plane_normal=nrm[idx])
+        good = np.asarray(proj.converged, dtype=bool)
+        pts[idx[good]] = proj.points[good]
+        # where the in-plane projection fails, a ray hit outside the usual window still lies on the wall
+        far = idx[~good & hit[idx] & ~cap[idx]]
+        pts[far] = o[far] + d[far] * t[far, None]
+        lost = idx[~good & ~(hit[idx] & ~cap[idx])]
+        if lost.size:
+            raise MeshingError(f"{lost.size} cross-section wall point(s) could not be placed on the surface "
+                               f"(near {np.round(pts[lost[0]], 3).tolist()})")
     return pts.reshape(k, a, 3)
 
 
