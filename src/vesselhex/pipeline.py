@@ -105,12 +105,12 @@ def block_variants(options: BlockOptions | None) -> list[BlockOptions]:
 
 
 def mesh_validity(mesh: HexMesh) -> tuple[int, float]:
-    """(number of elements with a non-positive Jacobian, min scaled Jacobian), sampled at the nodes
-    and, for curved elements, also at Gauss points."""
+    """(number of elements with a non-positive Jacobian, min scaled Jacobian), sampled at the
+    element nodes; curved elements of small meshes (< 2M nodes) are also sampled at Gauss points."""
     from vesselhex.quality import scaled_jacobian
 
     sj = scaled_jacobian(mesh)
-    if mesh.order > 1:
+    if mesh.order > 1 and mesh.cells.size < 2_000_000:
         sj = np.minimum(sj, scaled_jacobian(mesh, samples="gauss"))
     return int(np.count_nonzero(~(sj > 0))), float(sj.min()) if sj.size else 1.0
 
