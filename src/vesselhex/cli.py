@@ -18,6 +18,7 @@ from vesselhex import __version__
 from vesselhex.errors import VesselhexError
 
 EXIT_USER = 2
+EXIT_INVALID_MESH = 3  # the mesh was written, but some elements have a non-positive Jacobian
 
 
 # ----------------------------------------------------------------------------- output helpers
@@ -135,7 +136,21 @@ def cmd_mesh(args, con: Console) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print_summary(con, summary, outputs)
-    return 0
+        _details(con, result)
+    return EXIT_INVALID_MESH if summary["scaled_jacobian"]["n_invalid"] else 0
+
+
+def _details(con: Console, result) -> None:
+    """--verbose: how the block structure was chosen and the skeleton it came from."""
+    sk = result.skeleton
+    con.detail(f"skeleton  {sk.n_points} points, {len(sk.edges)} segments, {len(sk.junctions())} junctions, "
+               f"{len(sk.terminals())} terminals; radii {sk.radii.min():.4g} .. {sk.radii.max():.4g}")
+    info = result.report.get("block_variant")
+    if info:
+        tried = ", ".join("failed" if bad is None else f"{bad} invalid (min SJ {q:.3f})" for bad, q in info["tried"])
+        con.detail(f"blocks    variant {info['variant']} kept; tried: {tried}")
+    caps = result.blocks.cap_names
+    con.detail("caps      " + ", ".join(f"{n} r={r:.4g}" for n, r in zip(caps, result.blocks.cap_radius)))
 
 
 def _pictures(result, out_dir: Path, con: Console) -> list[str]:
