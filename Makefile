@@ -7,11 +7,11 @@ PYTEST_ARGS ?= -n 2
 
 .PHONY: demo test venv bench docs clean
 
-$(STAMP): requirements.txt requirements-viz.txt pyproject.toml
+$(STAMP): requirements.txt requirements-viz.txt constraints.txt pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "error: $(PY) not found (vesselhex needs Python 3.11)"; exit 1; }
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -r requirements.txt -r requirements-viz.txt
+	$(BIN)/python -m pip install --quiet -r requirements.txt -r requirements-viz.txt -c constraints.txt
 	$(BIN)/python -m pip install --quiet --no-deps -e .
 	@touch $(STAMP)
 
