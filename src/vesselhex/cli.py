@@ -12,7 +12,6 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 
 from vesselhex import __version__
 from vesselhex.errors import VesselhexError
@@ -149,6 +148,9 @@ def _details(con: Console, result) -> None:
     if info:
         tried = ", ".join("failed" if bad is None else f"{bad} invalid (min SJ {q:.3f})" for bad, q in info["tried"])
         con.detail(f"blocks    variant {info['variant']} kept; tried: {tried}")
+        if info.get("untangled"):
+            u = info["untangled"]
+            con.detail(f"untangle  {u['before']} folded element(s) -> {u['after']}, {u['moved']} nodes moved")
     caps = result.blocks.cap_names
     con.detail("caps      " + ", ".join(f"{n} r={r:.4g}" for n, r in zip(caps, result.blocks.cap_radius)))
 
@@ -169,7 +171,6 @@ def _pictures(result, out_dir: Path, con: Console) -> list[str]:
 
 
 def cmd_demo(args, con: Console) -> int:
-    from vesselhex.io.msh import write_msh
     from vesselhex.pipeline import mesh_skeleton
     from vesselhex.skeleton.readers import write_skeleton_json
     from vesselhex.skeleton.synthetic import aortic_arch

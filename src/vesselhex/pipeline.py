@@ -94,13 +94,15 @@ def mesh_skeleton(skeleton: Skeleton, order: int = 2, n_el: int = 2, level: floa
     return _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, timer)
 
 
-def block_variants(options: BlockOptions | None) -> list[BlockOptions]:
+def block_variants(options: BlockOptions | None, n_junctions: int = 2) -> list[BlockOptions]:
     """The block-structure variants tried in turn until the mesh is valid: the given options,
-    then four-layer junction half-tubes, then the other way of handling close bifurcations."""
+    then four-layer junction half-tubes, then (with two or more bifurcations) the other way of
+    handling close bifurcations."""
     base = options or BlockOptions()
     alt_merge = dataclasses.replace(base, merge=0.0) if base.merge > 0 else dataclasses.replace(base, merge=1.5)
-    out = [base, dataclasses.replace(base, junction_layers=4 if base.junction_layers == 2 else 2), alt_merge,
-           dataclasses.replace(alt_merge, junction_layers=4 if base.junction_layers == 2 else 2)]
+    out = [base, dataclasses.replace(base, junction_layers=4 if base.junction_layers == 2 else 2)]
+    if n_junctions >= 2:
+        out += [alt_merge, dataclasses.replace(alt_merge, junction_layers=4 if base.junction_layers == 2 else 2)]
     return out
 
 
@@ -118,12 +120,14 @@ def mesh_validity(mesh: HexMesh) -> tuple[int, float]:
 def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=None, timer=None,
                    terminal_planes=None, auto: bool = True):
     """Block structure + mesh; with `auto`, further block variants (block_variants) are tried while
-    the mesh has invalid elements, and the best one is kept.
+    the mesh has invalid elements, and the best one is kept; folds left in a linear mesh are then
+    untangled locally (mesh.untangle).
     Returns (blocks, mesh, info) with info {"variant": index, "tried": [(invalid, min SJ), ...]}."""
     from vesselhex.errors import MeshingError
 
     timer = timer or Timer()
-    variants = block_variants(block_options) if auto else [block_options or BlockOptions()]
+    variants = (block_variants(block_options, len(skeleton.junctions())) if auto
+                else [block_options or BlockOptions()])
     best, tried, last_error = None, [], None
     for k, opt in enumerate(variants):
         try:
@@ -145,12 +149,24 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     if best is None:
         raise last_error
     bad, qmin, k, blocks, mesh = best
+    untangled = None
+    if bad and mesh.order == 1:
+        from vesselhex.mesh.untangle import untangle
+
+        saved = mesh.points.copy()
+        with timer("untangle"):
+            untangled = untangle(mesh)
+            bad2, q2 = mesh_validity(mesh)
+        if (bad2, -q2) < (bad, -qmin):
+            bad, qmin = bad2, q2
+        else:
+            mesh.points[:] = saved
     if bad:
         import warnings
 
         warnings.warn(f"{bad} element(s) with a non-positive Jacobian remain (min scaled Jacobian {qmin:.3g}) "
                       f"after trying {len(tried)} block variants", stacklevel=2)
-    return blocks, mesh, {"variant": k, "tried": tried}
+    return blocks, mesh, {"variant": k, "tried": tried, "untangled": untangled}
 
 
 def _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, timer, caps=None,
