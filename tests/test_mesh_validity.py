@@ -32,17 +32,6 @@ KNOWN_BAD = {("35_35_r0.3", 2, 2), ("35_35_r0.3", 3, 1), ("35_35_r0.3", 3, 2),
              ("3_70_r0.8_0.6", 2, 2), ("3_70_r0.8_0.6", 3, 2)}
 
 
-@pytest.fixture(scope="module")
-def gmsh_api():
-    started = not gmsh.isInitialized()
-    if started:
-        gmsh.initialize(["-nopopup"])
-    gmsh.option.setNumber("General.Terminal", 0)
-    yield gmsh
-    if started:
-        gmsh.finalize()
-
-
 @functools.lru_cache(maxsize=8)
 def surface_and_blocks(key: str):
     sk = validate(CASES[key]())

@@ -129,14 +129,21 @@ def cmd_mesh(args, con: Console) -> int:
                             Path(args.vtu) if args.vtu else None, args.msh_version, args.binary)
     if args.pictures:
         outputs += _pictures(result, Path(args.pictures), con)
+    summary = report_run(con, args, result, outputs)
+    if not args.json:
+        _details(con, result)
+    return EXIT_INVALID_MESH if summary["scaled_jacobian"]["n_invalid"] else 0
+
+
+def report_run(con: Console, args, result, outputs: list[str]) -> dict:
+    """The run's summary: JSON on stdout with --json, else the one-screen text summary."""
     summary = result.summary()
     summary["outputs"] = outputs
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         print_summary(con, summary, outputs)
-        _details(con, result)
-    return EXIT_INVALID_MESH if summary["scaled_jacobian"]["n_invalid"] else 0
+    return summary
 
 
 def _details(con: Console, result) -> None:
@@ -191,12 +198,8 @@ def cmd_demo(args, con: Console) -> int:
             outputs += _pictures(result, out, con)
         except VesselhexError as exc:
             con.say(f"vesselhex: note: pictures skipped ({exc})")
-    summary = result.summary()
-    summary["outputs"] = outputs
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        print_summary(con, summary, outputs)
+    report_run(con, args, result, outputs)
+    if not args.json:
         if args.pictures_only:
             con.say(f"\nThe pictures are in {out.resolve()}/")
         else:
