@@ -137,7 +137,7 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
                 mesh = generate_mesh(blocks, surface, order=order, n_el=n_el, progress=progress)
         except MeshingError as exc:
             tried.append((None, None))
-            last_error = exc
+            last_error = last_error or exc  # report the failure of the requested options
             continue
         with timer("quality"):
             bad, qmin = mesh_validity(mesh)

@@ -877,6 +877,13 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
             print("J", info["point"], "k", k, "slots", slots, "u-ang", np.round(info["ang"][slots], 3),
                   "sec-ang", [round(ang(sec_v[s_, 4] - M), 3) for s_ in secs], "apex", round(a_i, 3), round(a_j, 3))
         delta = (a_j - a_i) % (2 * np.pi)
+        sector = (info["ang"][slots[kn]] - info["ang"][slots[k]]) % (2 * np.pi)
+        if delta > sector + 0.5 * (2 * np.pi - sector):
+            # the facing half-sections overlap around d (their apexes are in the wrong order): fall
+            # back to the bisector of the branch directions; the blocks may fold, and the mesh
+            # check downstream decides
+            a_i = ang(info["u"][slots[k]])
+            delta = sector
         phi = a_i + 0.5 * delta
         w = np.cos(phi) * b0 + np.sin(phi) * b1
         t2, h2 = _rays(surface, M[None], w[None], np.array([reach]))
