@@ -60,11 +60,11 @@ def _energy(X, H, delta):
     ge1 = 2 * dE_dF[..., None] * e1 + g_sig * c23
     ge2 = 2 * dE_dF[..., None] * e2 + g_sig * c31
     ge3 = 2 * dE_dF[..., None] * e3 + g_sig * c12
-    G = np.zeros_like(X)
     nbr = H[:, _NB]  # (m, 8, 3)
-    for k, ge in enumerate((ge1, ge2, ge3)):
-        np.add.at(G, nbr[:, :, k].ravel(), ge.reshape(-1, 3))
-        np.add.at(G, H.ravel(), -ge.reshape(-1, 3))
+    idx = np.concatenate([nbr[:, :, 0].ravel(), nbr[:, :, 1].ravel(), nbr[:, :, 2].ravel(), H.ravel()])
+    tot = -(ge1 + ge2 + ge3)
+    val = np.concatenate([ge1.reshape(-1, 3), ge2.reshape(-1, 3), ge3.reshape(-1, 3), tot.reshape(-1, 3)])
+    G = np.stack([np.bincount(idx, weights=val[:, c], minlength=X.shape[0]) for c in range(3)], axis=1)
     return float(E.sum()), G
 
 
