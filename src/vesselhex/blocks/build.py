@@ -440,6 +440,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
 
     # --- clearance: distance from each junction to its branches' first sections
     clear = _junction_clearances(surface, lines, paths, jinfo, deg, opt)
+    shared = _shared_positions(surface, lines, clear, opt)
 
     # --- sections along every branch
     sec_pos, sec_nrm, sec_rad, sec_branch = [], [], [], []
@@ -448,7 +449,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     for b, (path, pl) in enumerate(zip(paths, lines)):
         d0 = clear.get((b, 0))
         d1 = clear.get((b, 1))
-        s_list, n_list, serve = _place_sections(pl, d0, d1, opt)
+        s_list, n_list, serve = _place_sections(pl, d0, d1, opt, shared.get(b))
         pos, rad, _ = pl.at(np.asarray(s_list))
         base = len(sec_pos)
         sec_pos.extend(pos)
@@ -568,7 +569,35 @@ def _cap_names(sk: Skeleton, term_points: list[int], inlet: int | None) -> list[
     return names
 
 
-def _place_sections(pl: Polyline, d0: float | None, d1: float | None, opt: BlockOptions):
+def _shared_positions(surface, lines, clear, opt) -> dict:
+    """For a branch between two junctions too close for a section each: the arc length, in the
+    middle half of the branch, where its one shared cross-section is roundest (the smallest worst
+    wall-ray deviation from the radius: the least of the side openings in it)."""
+    out = {}
+    for b, pl in enumerate(lines):
+        d0, d1 = clear.get((b, 0)), clear.get((b, 1))
+        if d0 is None or d1 is None:
+            continue
+        gap = opt.min_gap * 0.5 * (pl.r[0] + pl.r[-1])
+        if d0 + d1 + gap <= pl.length:
+            continue
+        ts = np.linspace(0.25, 0.75, 11) * pl.length
+        pos, rad, tan = pl.at(ts)
+        e1 = np.array([any_perpendicular(n) for n in tan])
+        e2 = np.cross(tan, e1)
+        dirs = _plane_dirs(e1, e2, T.WALL_ANGLES)
+        t, hit = _rays(surface, np.repeat(pos, 8, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * rad, 8))
+        ratio = np.where(hit, t / np.repeat(rad, 8), 2.5).reshape(-1, 8)
+        bad = np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1)
+        # prefer the proportional split among near-equal candidates
+        prop = pl.length * d0 / (d0 + d1)
+        score = bad + 0.05 * np.abs(ts - prop) / pl.length
+        out[b] = float(ts[int(np.argmin(score))])
+    return out
+
+
+def _place_sections(pl: Polyline, d0: float | None, d1: float | None, opt: BlockOptions,
+                    shared_s: float | None = None):
     """Arc-length positions and plane normals of a branch's sections.
 
     d0, d1: distance of the junction's first section from the start / end (None: terminal end).
@@ -601,7 +630,7 @@ def _place_sections(pl: Polyline, d0: float | None, d1: float | None, opt: Block
     gap1 = opt.min_gap * r1
     if d0 is not None and d1 is not None and lo + 0.5 * (gap0 + gap1) > hi:
         # two junctions closer than their clearances: one shared section
-        s = L * d0 / (d0 + d1)
+        s = shared_s if shared_s is not None else L * d0 / (d0 + d1)
         return [s], [pl.at(np.array([s]))[2][0]], None
     if d0 is not None and d1 is None and hi - lo < gap1:
         lo = L  # the terminal section is the junction's first section
