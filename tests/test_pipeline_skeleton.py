@@ -49,7 +49,10 @@ def surface_and_blocks(key: str):
     surface = ConvolutionSurface(sk, level=DEFAULT_LEVEL)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        blocks = build_blocks(sk, surface)
+        try:
+            blocks = build_blocks(sk, surface)
+        except MeshingError:  # the automatic path may still find a variant that builds
+            blocks = None
     return sk, surface, blocks
 
 
@@ -129,15 +132,14 @@ SYNTHAORTA_GAP = pytest.mark.xfail(reason="close supra-aortic branches: merged j
 @pytest.mark.parametrize("case", SYNTH_CASES)
 @SYNTHAORTA_GAP
 def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, case, p):
-    _, surface, blocks = surface_and_blocks(f"synth_{case}")
+    # the product's automatic path (block variants, then untangling for linear meshes)
+    sk, surface, _ = surface_and_blocks(f"synth_{case}")
     failures = []
-    cj = checks.corner_jacobians(blocks.vertices, blocks.hexes)
-    if cj.min() <= 0:
-        bad = np.flatnonzero((cj <= 0).any(axis=1))
-        failures.append(f"{bad.size} blocks with a corner Jacobian <= 0 (min {cj.min():.3g}): {bad[:8].tolist()}")
     for n_el in N_ELS:
         try:
-            mesh = generate_mesh(blocks, surface, order=p, n_el=n_el)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                blocks, mesh, info = build_and_mesh(sk, surface, p, n_el)
         except MeshingError as exc:  # keep going: the other n_el tell more
             failures.append(f"n_el={n_el}: MeshingError: {exc}")
             continue
@@ -147,9 +149,9 @@ def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, case, p):
         q = gmsh_min_det_jac(gmsh_api, path)
         assert q.size == mesh.n_cells
         if not np.all(q > 0):
-            failures.append(f"n_el={n_el}: {describe_bad(q, mesh, blocks)}")
+            failures.append(f"n_el={n_el} (block variant {info['variant']}): {describe_bad(q, mesh, blocks)}")
         path.unlink()
-    assert not failures, f"SynthAorta case {case}, p={p}, {blocks.n_blocks} blocks: " + "; ".join(failures)
+    assert not failures, f"SynthAorta case {case}, p={p}: " + "; ".join(failures)
 
 
 # ---------------------------------------------------------------- 2. SynthAorta case 1 quality
@@ -157,8 +159,10 @@ def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, case, p):
 @pytest.mark.slow
 @SYNTHAORTA_GAP
 def test_synthaorta_case1_quality_p1_n8():
-    _, surface, blocks = surface_and_blocks("synth_1")
-    mesh = generate_mesh(blocks, surface, order=1, n_el=8)
+    sk, surface, _ = surface_and_blocks("synth_1")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, mesh, _ = build_and_mesh(sk, surface, 1, 8)
     s = Q.summarize(Q.scaled_jacobian(mesh))
     figures = f"scaled Jacobian min {s['min']:.4f} median {s['median']:.4f} ({s['n']} elements; authors 0.11 / 0.96)"
     print(figures)
