@@ -31,7 +31,6 @@ from vesselhex.implicit.projection import ray_to_surface
 from vesselhex.skeleton.graph import Skeleton
 
 
-_DEBUG = False
 RAY_WINDOW = (0.7, 1.4)  # accepted wall-ray length, in section radii; else in-plane projection
 
 
@@ -208,8 +207,7 @@ def _hubs(sk: Skeleton, paths: list[np.ndarray], opt):
             adj.setdefault(centre, []).extend([(a_, np.array([centre, a_])), (c_, np.array([centre, c_]))])
             adj[a_] = [(x, pth) for x, pth in adj.get(a_, []) if x != c_] + [(centre, np.array([a_, centre]))]
             adj[c_] = [(x, pth) for x, pth in adj.get(c_, []) if x != a_] + [(centre, np.array([c_, centre]))]
-            import warnings as _w
-            _w.warn(f"{len(members)} bifurcations closer than their radii near "
+            warnings.warn(f"{len(members)} bifurcations closer than their radii near "
                     f"{np.round(q, 3).tolist()} are meshed as one junction of degree {len(members) + 2}",
                     stacklevel=4)
         else:
@@ -421,9 +419,6 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     opt = options or BlockOptions()
     opt.check()
     sk = skeleton
-    P, R = sk.points, sk.radii
-    deg = sk.degree()
-    nbrs = sk.neighbours()
     paths = branch_paths(sk)
     P, R, deg, paths, hubs = _hubs(sk, paths, opt)
     P, R, deg = _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt)
@@ -449,7 +444,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     for b, (path, pl) in enumerate(zip(paths, lines)):
         d0 = clear.get((b, 0))
         d1 = clear.get((b, 1))
-        s_list, n_list, serve = _place_sections(pl, d0, d1, opt, shared.get(b))
+        s_list, n_list = _place_sections(pl, d0, d1, opt, shared.get(b))
         pos, rad, _ = pl.at(np.asarray(s_list))
         base = len(sec_pos)
         sec_pos.extend(pos)
@@ -631,7 +626,7 @@ def _place_sections(pl: Polyline, d0: float | None, d1: float | None, opt: Block
     if d0 is not None and d1 is not None and lo + 0.5 * (gap0 + gap1) > hi:
         # two junctions closer than their clearances: one shared section
         s = shared_s if shared_s is not None else L * d0 / (d0 + d1)
-        return [s], [pl.at(np.array([s]))[2][0]], None
+        return [s], [pl.at(np.array([s]))[2][0]]
     if d0 is not None and d1 is None and hi - lo < gap1:
         lo = L  # the terminal section is the junction's first section
     if d1 is not None and d0 is None and hi - lo < gap0:
@@ -654,7 +649,7 @@ def _place_sections(pl: Polyline, d0: float | None, d1: float | None, opt: Block
     elif hi > 0.0:
         s_list.append(hi)
         n_list.append(pl.at(np.array([hi]))[2][0])
-    return s_list, n_list, None
+    return s_list, n_list
 
 
 def _branch_frames(pos, nrm, s, a0, a1) -> np.ndarray:
@@ -834,12 +829,6 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
                 qi = [pr(X), pr(secs[0][0]), pr(apex[2 * p_i]), pr(W)]
                 qj = [pr(X), pr(W), pr(apex[2 * p_i + 1]), pr(secs[1][0])]
                 ok = convex(qi) and convex(qj)
-            if _DEBUG and not ok:
-                print("pair", info["point"], si, sj, "sector", round(np.degrees(sector), 1), "foot",
-                      np.round(np.degrees(foot), 1), "D", [round(D[e], 2) for e in ends],
-                      "caps", [round(tmax_of(*e), 2) for e in ends], "tw", round(float(tw[p_i]), 2),
-                      "secdist", [round(float(np.linalg.norm(c - X)), 2) for c, _, _ in secs],
-                      "ends", [int(paths[b][-1] if e == 0 else paths[b][0]) for b, e in ends])
             if not ok and grow(ends, foot):
                 changed = True
         if not changed:
@@ -902,9 +891,6 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
         allv = sec_v.reshape(-1, 3)
         a_i = ang(allv[hi[T.W2]] - M)
         a_j = ang(allv[hj[T.W2]] - M)
-        if _DEBUG:
-            print("J", info["point"], "k", k, "slots", slots, "u-ang", np.round(info["ang"][slots], 3),
-                  "sec-ang", [round(ang(sec_v[s_, 4] - M), 3) for s_ in secs], "apex", round(a_i, 3), round(a_j, 3))
         delta = (a_j - a_i) % (2 * np.pi)
         sector = (info["ang"][slots[kn]] - info["ang"][slots[k]]) % (2 * np.pi)
         if delta > sector + 0.5 * (2 * np.pi - sector):

@@ -85,7 +85,7 @@ def _plan(mesh: HexMesh):
         raise OptionError("volume regions must be >= 0")
     if tags.size and tags.min() < 1:
         raise OptionError("boundary tags must be >= 1 to become gmsh physical groups")
-    blocks, tag = [], 1  # first_tag: offset added to the row index (cells 1, quads ne + 1)
+    blocks = []  # first_tag: offset added to the row index (cells 1, quads ne + 1)
     for r in regions:
         rows = slice(None) if regions.size == 1 else np.flatnonzero(region == r)
         cnt = mesh.n_cells if regions.size == 1 else rows.size

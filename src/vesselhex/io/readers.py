@@ -26,7 +26,6 @@ def boundary_faces(cells: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarra
     p = int(order)
     fn = hex_face_nodes(p)  # (6, (p+1)^2)
     corner = np.array([0, p, (p + 1) ** 2 - 1, p * (p + 1)])
-    ne = cells.shape[0]
     keys = np.sort(cells[:, fn[:, corner]].reshape(-1, 4).astype(np.int64), axis=1)  # (6ne, 4)
     order_ = np.lexsort(keys.T[::-1])
     k = keys[order_]
