@@ -148,3 +148,21 @@ def test_bad_shapes():
         Sphere([0, 0, 0], 0.0)
     with pytest.raises(OptionError):
         Cylinder([0, 0, 0], [0, 0, 0], 1.0)
+
+
+def test_directional_project_outside_support_uses_the_wall_crossing():
+    # a convolution surface has no gradient outside its kernel support: Newton cannot start there,
+    # the line through the point still meets the wall (radius 1 cylinder)
+    from vesselhex.implicit.convolution import ConvolutionSurface
+    from vesselhex.implicit.projection import directional_project
+    from vesselhex.skeleton import synthetic
+
+    surf = ConvolutionSurface(synthetic.straight(radius=1.0, length=10.0), level=0.25)  # support 1.49
+    x = np.array([[1.9, 0.0, 0.0], [0.0, -1.8, 0.0]]) + np.array([0.0, 0.0, 5.0])
+    assert np.all(np.linalg.norm(surf.gradient(x), axis=1) == 0)  # outside the support
+    d = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    p = directional_project(surf, x, d, scale=1.0, tol=1e-9)
+    assert p.converged.all()
+    np.testing.assert_allclose(np.abs(surf.value(p.points)), 0, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(p.points[:, :2], axis=1), 1.0, atol=2e-2)
+    np.testing.assert_allclose(p.points[:, 2], 5.0, atol=1e-12)  # moved along its line only

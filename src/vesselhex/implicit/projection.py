@@ -253,4 +253,15 @@ def directional_project(
         x[rest] = p.points
         converged[rest] = p.converged
         residual[rest] = p.residual
+    rest = np.flatnonzero(~converged)
+    if rest.size:
+        # last resort for points where the field gives no usable gradient (e.g. outside the
+        # support of a convolution surface): the wall crossing on the line within 2 scales
+        reach = 2.0 * sc[rest]
+        t, hit = ray_to_surface(surface, start[rest] - reach[:, None] * dirs[rest], dirs[rest], 2.0 * reach)
+        hit &= np.abs(t - reach) <= reach
+        idx = rest[hit]
+        x[idx] = start[idx] + (t[hit] - reach[hit])[:, None] * dirs[idx]
+        converged[idx] = True
+        residual[idx] = 0.0
     return Projection(x, converged, residual)

@@ -16,7 +16,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import cg
 
 from vesselhex.blocks.structure import FACE_INTERIOR, BlockStructure
-from vesselhex.implicit.projection import directional_project
+from vesselhex.implicit.projection import directional_project, ray_to_surface
 from vesselhex.errors import MeshingError, OptionError
 from vesselhex.implicit.base import ImplicitSurface
 from vesselhex.mesh.distribution import Distribution, EdgeDistributions, edge_parameters
@@ -117,7 +117,8 @@ def generate_mesh(
         chord = x1[we] - x0[we]
         mid = proj.project(0.5 * (x0[we] + x1[we]), 0.5 * (vscale[e0[we]] + vscale[e1[we]]), cap,
                            cap_normal, "wall edge midpoints", where,
-                           directions=_normal_to(g0 + g1, chord))
+                           directions=_normal_to(g0 + g1, chord),
+                           inside=lambda bad: _edge_block_centres(topo, verts, we[bad]))
         curve = edge_quadratic(x0[we], mid, x1[we], tpar[we])  # (nw, n, 3)
         inner = curve[:, 1:-1].reshape(-1, 3)
         m = n - 2
@@ -166,9 +167,12 @@ class _Projector:
         self.topo = topo
         self.seconds = 0.0
 
-    def project(self, x, scale, cap, cap_normal, what, where, directions=None) -> np.ndarray:
+    def project(self, x, scale, cap, cap_normal, what, where, directions=None, inside=None) -> np.ndarray:
         """x (k, 3), scale (k,), cap (k,) cap index or -1 (rim: stay in that cap's plane).
-        where: callable(bad mask) -> block ids, or an array of block ids per point."""
+        where: callable(bad mask) -> block ids, or an array of block ids per point.
+        inside: optional callable(bad mask) -> (m, 3) points inside the vessel: a point that does not
+        converge (e.g. outside a convolution surface's support, where the field has no gradient)
+        is then placed where the ray from its inside point through it crosses the wall."""
         t0 = time.perf_counter()
         out = np.empty_like(x)
         ok = np.ones(x.shape[0], dtype=bool)
@@ -187,6 +191,12 @@ class _Projector:
             good = np.asarray(p.converged, dtype=bool) & np.all(np.isfinite(pts), axis=1)
             ok[sel] = good
             res[sel] = np.asarray(p.residual, dtype=np.float64) / scale[sel]
+        if inside is not None and not ok.all() and self.surface is not None:
+            bad = np.flatnonzero(~ok & (cap < 0))
+            o = inside(~ok & (cap < 0))
+            t, hit = ray_to_surface(self.surface, o, x[bad] - o, 3.0)
+            out[bad[hit]] = o[hit] + t[hit, None] * (x[bad[hit]] - o[hit])
+            ok[bad[hit]] = True
         self.seconds += time.perf_counter() - t0
         if not ok.all():
             bad = ~ok
@@ -204,6 +214,14 @@ def _vertex_blocks(topo: Topology, verts: np.ndarray) -> Callable:
         return np.flatnonzero(np.isin(topo.block_corners, verts[bad]).any(axis=1))
 
     return where
+
+
+def _edge_block_centres(topo: Topology, verts: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(len(edges), 3) corner centroid of one block holding each edge."""
+    b_idx, _, k_idx = np.nonzero(topo.block_edges[:, :, None] == edges[None, None, :])
+    first = np.zeros(edges.size, dtype=np.int64)
+    first[k_idx[::-1]] = b_idx[::-1]
+    return verts[topo.block_corners[first]].mean(axis=1)
 
 
 def _edge_blocks(topo: Topology, edges: np.ndarray) -> np.ndarray:
