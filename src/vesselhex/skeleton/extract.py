@@ -335,6 +335,36 @@ def _centre(dense: list[np.ndarray], r_branch: list[float], V: np.ndarray, F: np
     return np.split(P, np.cumsum(sizes)[:-1])
 
 
+def _centre_junctions(P: np.ndarray, rho: np.ndarray, V: np.ndarray, F: np.ndarray,
+                      n_iter: int) -> np.ndarray:
+    """Junction points P (j, 3) moved up the wall distance to the local maximal inscribed ball.
+
+    The refined position of a junction cluster is a surface centroid; where a side branch leaves
+    its parent at an acute angle the centroid is pulled into the crotch, next to the wall. Each
+    step moves a point by eta_k x rho (its branches' radius, (j,)) along the unit direction away
+    from its nearest surface point, eta_k = 0.3 x 0.75^k (total travel < 1.2 rho, so a junction
+    cannot leave its own tube); the deepest position met is kept (at the inscribed-ball centre
+    the direction flips from side to side and the damped steps settle there).
+    """
+    P = np.asarray(P, dtype=np.float64).copy()
+    if len(P) == 0 or n_iter <= 0:
+        return P
+    best = P.copy()
+    best_d = np.full(len(P), -np.inf)
+    for k in range(n_iter + 1):
+        s, _, C, _ = igl.signed_distance(P, V, F)
+        d = np.linalg.norm(P - C, axis=1)
+        depth = np.where(s < 0, d, -d)
+        better = depth > best_d
+        best[better], best_d[better] = P[better], depth[better]
+        if k == n_iter:
+            break
+        u = (P - C) * np.where(s < 0, 1.0, -1.0)[:, None]
+        u /= np.linalg.norm(u, axis=1)[:, None] + 1e-300
+        P = P + (0.3 * 0.75 ** k) * rho[:, None] * u
+    return best
+
+
 def _resample(P: np.ndarray, R: np.ndarray, spacing: float) -> np.ndarray:
     """Interior points (q, 3) of the dense polyline P (k, 3) resampled at spacing x radius R (k,).
 
@@ -466,6 +496,16 @@ def extract_skeleton(
     alive_list = list(alive)
     pos, rad = _split_high_degree(adj, pos, rad, alive_list)
     alive = np.asarray(alive_list, dtype=bool)
+    # 4c'. junctions to the centre of their maximal inscribed ball (the cluster centroid of an
+    # acute side branch sits in the crotch); step scale = the larger of the junction's own wall
+    # distance and the median of its neighbours' (a crotch-side junction underestimates it)
+    junc = np.array([v for v in np.flatnonzero(alive) if len(adj[v]) >= 3], dtype=np.int64)
+    if centre_iter > 0 and len(junc):
+        rho = np.array([max(rad[j], float(np.median(rad[list(adj[j])]))) for j in junc])
+        pos = pos.copy()
+        pos[junc] = _centre_junctions(pos[junc], rho, Vs, Fs, 2 * centre_iter)
+        rad = rad.copy()
+        rad[junc], _ = wall_distance(pos[junc], V0, F0, cap_faces)
     for path in _branches(adj, alive):
         a, b = path[0], path[-1]
         if len(adj[a]) >= 3 and len(adj[b]) >= 3:
