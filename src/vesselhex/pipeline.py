@@ -26,6 +26,7 @@ from vesselhex.skeleton.graph import Skeleton
 
 MAX_ORDER = 9  # gmsh's Lagrange hexahedra stop at order 9
 SURFACE_SUFFIXES = (".stl", ".obj", ".ply", ".vtp", ".vtk")
+UNTANGLE_SECONDS = 120.0  # time bound of the local untangling (large meshes, many folds)
 DEFAULT_LEVEL = 0.25  # convolution iso-value: kernel support 1.5 radii, little blending between branches
 
 ProgressFn = Callable[[str, float], None]
@@ -120,8 +121,8 @@ def mesh_validity(mesh: HexMesh) -> tuple[int, float]:
 def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=None, timer=None,
                    terminal_planes=None, auto: bool = True):
     """Block structure + mesh; with `auto`, further block variants (block_variants) are tried while
-    the mesh has invalid elements, and the best one is kept; folds left in a linear mesh are then
-    untangled locally (mesh.untangle).
+    the mesh has invalid elements, and the best one is kept; folds left are then untangled locally
+    (mesh.untangle, any order), kept only if the mesh gets better.
     Returns (blocks, mesh, info) with info {"variant": index, "tried": [(invalid, min SJ), ...]}."""
     from vesselhex.errors import MeshingError
 
@@ -150,12 +151,13 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
         raise last_error
     bad, qmin, k, blocks, mesh = best
     untangled = None
-    if bad and mesh.order == 1:
+    if bad:
         from vesselhex.mesh.untangle import untangle
 
         saved = mesh.points.copy()
         with timer("untangle"):
-            untangled = untangle(mesh)
+            # curved meshes: true high-order Jacobian; wall nodes may slide along the surface
+            untangled = untangle(mesh, surface=surface, time_limit=UNTANGLE_SECONDS)
             bad2, q2 = mesh_validity(mesh)
         if (bad2, -q2) < (bad, -qmin):
             bad, qmin = bad2, q2

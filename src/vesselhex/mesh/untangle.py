@@ -1,13 +1,16 @@
 """Local untangling of folded elements (Escobar-style smooth untangling functional).
 
 Where wall projection folds the first element layer at a concave saddle, the interior nodes
-around the folded elements are moved to minimise, over every corner of every (sub-)hexahedron
-in the region, |J|_F^2 / (3 h(det J)^(2/3)) with h(s) = (s + sqrt(s^2 + 4 delta^2)) / 2: a smooth
-function that is finite for inverted corners and penalises them, so the minimiser untangles
-(Escobar, Rodriguez, Montenegro, Montero, Gonzalez-Yuste 2003). Wall and cap nodes, and nodes
-shared with elements outside the region, do not move. Curved elements are handled through the
-linear sub-hexahedra of their node lattice (which does not guarantee valid curved elements: the
-pipeline applies it to linear meshes).
+around the folded elements are moved to minimise sum |J|_F^2 / (3 h(det J)^(2/3)) with
+h(s) = (s + sqrt(s^2 + 4 delta^2)) / 2: a smooth function that is finite for inverted Jacobians
+and penalises them, so the minimiser untangles (Escobar, Rodriguez, Montenegro, Montero,
+Gonzalez-Yuste 2003). For linear meshes J is taken at the 8 corners of each hexahedron (the
+original corner-tetrahedron form); for curved (p >= 2) elements J is the true Jacobian of the
+Lagrange map at a tensor grid of sample points, and validity is certified by Bezier bounds of
+det J (a polynomial of degree 3p - 1 per direction) with adaptive subdivision (Johnen, Remacle,
+Geuzaine 2013), the criterion gmsh's minDetJac uses. Wall and cap nodes, and nodes shared with
+elements outside the region, do not move; optionally, wall nodes slide along the surface
+(tangent-plane moves projected back onto it) when fixed walls leave folds.
 """
 from __future__ import annotations
 
@@ -68,8 +71,19 @@ def _energy(X, H, delta):
     return float(E.sum()), G
 
 
-def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300) -> dict:
-    """Untangle the folded elements of `mesh` in place (mesh.points). Returns
+def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface=None, slide: bool = True,
+             time_limit: float = 60.0) -> dict:
+    """Untangle the folded elements of `mesh` in place (mesh.points): linear meshes through
+    the corner form (untangle_linear), curved ones through their true Jacobian (untangle_curved;
+    surface, slide and time_limit apply there). Returns the report of the one applied."""
+    if int(mesh.order) == 1:
+        return untangle_linear(mesh, layers, max_iter)
+    return untangle_curved(mesh, layers, max_iter, surface=surface, slide=slide, time_limit=time_limit)
+
+
+def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300) -> dict:
+    """Untangle the folded elements of `mesh` in place (mesh.points) through the linear
+    sub-hexahedra of its node lattice (their 8 corner Jacobians). Returns
     {"before": folded sub-hexes, "after": folded sub-hexes, "moved": free nodes}."""
     p = int(mesh.order)
     H_all = sub_hexes(mesh.cells, p)
@@ -127,3 +141,374 @@ def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300) -> dict:
     rep["moved"] = int(free.size)
     return rep
 
+
+# ---------------------------------------------------------------- curved elements: Jacobians
+def lagrange_1d(p: int, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Equispaced 1-D Lagrange basis of order p on [0, 1] at points t (q,): (values (q, p+1),
+    derivatives (q, p+1))."""
+    t = np.asarray(t, dtype=np.float64).ravel()
+    nodes = np.linspace(0.0, 1.0, p + 1)
+    V = np.ones((t.size, p + 1))
+    dV = np.zeros((t.size, p + 1))
+    for b in range(p + 1):  # product rule, p + 1 <= 10 factors
+        others = [c for c in range(p + 1) if c != b]
+        for c in others:
+            V[:, b] *= (t - nodes[c]) / (nodes[b] - nodes[c])
+        for c in others:
+            term = np.full(t.size, 1.0 / (nodes[b] - nodes[c]))
+            for d in others:
+                if d != c:
+                    term *= (t - nodes[d]) / (nodes[b] - nodes[d])
+            dV[:, b] += term
+    return V, dV
+
+
+def _tensor(Xe: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Xe (m, n, n, n, 3) [k, j, i] -> (m, qk, qj, qi, 3): A (qi, n) along i, B along j, C along k;
+    A, B, C may also be per element (m, q, n)."""
+    if A.ndim == 2:
+        return np.einsum("ai,bj,ck,mkjid->mcbad", A, B, C, Xe, optimize=True)
+    return np.einsum("mai,mbj,mck,mkjid->mcbad", A, B, C, Xe, optimize=True)
+
+
+def _tensor_adjoint(G: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Transpose of _tensor with shared matrices: G (m, qk, qj, qi, 3) -> (m, n, n, n, 3)."""
+    return np.einsum("ai,bj,ck,mcbad->mkjid", A, B, C, G, optimize=True)
+
+
+def _jacobian(Xe: np.ndarray, V: tuple, D: tuple) -> np.ndarray:
+    """(m, qk, qj, qi, 3 components, 3 derivatives) Jacobian of the Lagrange map on [0, 1]^3."""
+    (Vi, Vj, Vk), (Di, Dj, Dk) = V, D
+    return np.stack([_tensor(Xe, Di, Vj, Vk), _tensor(Xe, Vi, Dj, Vk), _tensor(Xe, Vi, Vj, Dk)], axis=-1)
+
+
+def _det_cof(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """det J (...) and its derivative d det / dJ = cofactor matrix (..., 3, 3)."""
+    a, b, c = J[..., 0], J[..., 1], J[..., 2]  # columns
+    bc, ca, ab = np.cross(b, c), np.cross(c, a), np.cross(a, b)
+    det = np.einsum("...i,...i->...", a, bc)
+    return det, np.stack([bc, ca, ab], axis=-1)
+
+
+def element_nodes(points: np.ndarray, cells: np.ndarray, p: int) -> np.ndarray:
+    """(m, n, n, n, 3) [k, j, i] node coordinates of tensor-ordered cells."""
+    n = p + 1
+    return points[cells].reshape(-1, n, n, n, 3)
+
+
+# ---------------------------------------------------------------- Bezier bounds of det J
+def _bernstein_inverse(d: int) -> np.ndarray:
+    """(d+1, d+1) matrix taking the values of a degree-d polynomial at d+1 equispaced points of
+    [0, 1] to its Bernstein (Bezier) coefficients."""
+    from math import comb
+
+    t = np.linspace(0.0, 1.0, d + 1)
+    l = np.arange(d + 1)
+    Bm = np.array([comb(d, k) for k in l])[None, :] * t[:, None] ** l[None, :] * (1 - t[:, None]) ** (d - l[None, :])
+    return np.linalg.inv(Bm)
+
+
+def det_bounds(Xe: np.ndarray, p: int, depth: int = 3, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Per element (lower bound of det J over the element, min of det J sampled) for curved
+    elements Xe (m, n, n, n, 3) (reference cube [0, 1]^3).
+
+    det J is a tensor polynomial of degree 3p - 1 per direction: its Bezier coefficients on a
+    sub-box bound it from below (and above). Boxes whose bound is <= 0 while every sample is
+    positive are split in eight, up to `depth` times. bound > 0 certifies a valid element;
+    sampled <= 0 proves an invalid one."""
+    m = Xe.shape[0]
+    q = 3 * p
+    Minv = _bernstein_inverse(q - 1)
+    t = np.linspace(0.0, 1.0, q)
+    bound = np.full(m, np.inf)
+    sampled = np.full(m, np.inf)
+    elem = np.arange(m)
+    origin = np.zeros((m, 3))
+    size = np.ones(m)
+    for level in range(depth + 1):
+        if elem.size == 0:
+            break
+        lo_all = np.empty(elem.size)
+        smin_all = np.empty(elem.size)
+        for s in range(0, elem.size, chunk):
+            sl = slice(s, s + chunk)
+            e, o, h = elem[sl], origin[sl], size[sl]
+            VD = [lagrange_1d(p, (o[:, a, None] + h[:, None] * t[None, :]).ravel()) for a in range(3)]
+            V = [v.reshape(e.size, q, p + 1) for v, _ in VD]
+            D = [d.reshape(e.size, q, p + 1) for _, d in VD]
+            X = Xe[e]
+            J = np.stack([_tensor(X, D[0], V[1], V[2]), _tensor(X, V[0], D[1], V[2]),
+                          _tensor(X, V[0], V[1], D[2])], axis=-1)
+            det, _ = _det_cof(J)  # (c, qk, qj, qi)
+            coef = np.einsum("ai,bj,ck,mkji->mcba", Minv, Minv, Minv, det, optimize=True)
+            lo_all[sl] = coef.reshape(e.size, -1).min(axis=1)
+            smin_all[sl] = det.reshape(e.size, -1).min(axis=1)
+        np.minimum.at(sampled, elem, smin_all)
+        split = (lo_all <= 0) & (smin_all > 0) & (level < depth)
+        keep = ~split
+        np.minimum.at(bound, elem[keep], lo_all[keep])
+        # children of the split boxes (elements already proven invalid are not refined)
+        proven = np.zeros(m, dtype=bool)
+        proven[elem[smin_all <= 0]] = True
+        split &= ~proven[elem]
+        if not split.any():
+            break
+        off = np.array([[a, b, c] for c in (0, 1) for b in (0, 1) for a in (0, 1)], dtype=np.float64)
+        h = size[split] / 2
+        origin = (origin[split][:, None, :] + h[:, None, None] * off[None]).reshape(-1, 3)
+        size = np.repeat(h, 8)
+        elem = np.repeat(elem[split], 8)
+    return bound, sampled
+
+
+# ---------------------------------------------------------------- curved elements: untangling
+def _ho_energy(Xl: np.ndarray, C: np.ndarray, p: int, V: tuple, D: tuple, delta: float,
+               bezier: tuple | None = None, chunk: int = 1024):
+    """Untangling functional summed over the sample points of the curved cells C (m, n^3) (local
+    node numbers into Xl (N, 3)); returns (energy, gradient (N, 3)).
+
+    bezier = (Minv, floor, weight): the samples are the 3p equispaced points per direction and
+    weight * sum(max(0, floor - c)^2) over the Bezier coefficients c of det J is added (pushes
+    the certificate of validity, min c > 0, not only the samples)."""
+    E, G = 0.0, np.zeros_like(Xl)
+    for s in range(0, C.shape[0], chunk):
+        e, g = _ho_energy_chunk(Xl, C[s:s + chunk], p, V, D, delta, bezier)
+        E += e
+        G += g
+    return E, G
+
+
+def _along_i(X, A):
+    return X @ A.T
+
+
+def _along_j(X, A):
+    return A @ X
+
+
+def _along_k(X, A):
+    sh = X.shape
+    return (A @ X.reshape(*sh[:-3], sh[-3], sh[-2] * sh[-1])).reshape(*sh[:-3], A.shape[0], sh[-2], sh[-1])
+
+
+def _cross0(a, b):
+    """Cross product of component-major arrays (3, ...)."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _bezier3(f, M):
+    """Apply the 1-D matrix M along the last three axes of f (..., q, q, q)."""
+    return _along_k(_along_j(_along_i(f, M), M), M)
+
+
+def _ho_energy_chunk(Xl, C, p, V, D, delta, bezier=None):
+    """Component-major sum factorisation: X (3, m, k, j, i); Jacobian columns a, b, c (3, m, q, q, q)."""
+    (Vi, Vj, Vk), (Di, Dj, Dk) = V, D
+    n = p + 1
+    X = np.moveaxis(Xl[C], -1, 0).reshape(3, C.shape[0], n, n, n)
+    XV, XD = _along_i(X, Vi), _along_i(X, Di)
+    XVV = _along_j(XV, Vj)
+    a = _along_k(_along_j(XD, Vj), Vk)
+    b = _along_k(_along_j(XV, Dj), Vk)
+    c = _along_k(XVV, Dk)
+    bc, ca, ab = _cross0(b, c), _cross0(c, a), _cross0(a, b)
+    sig = (a * bc).sum(0)
+    F = (a * a).sum(0) + (b * b).sum(0) + (c * c).sum(0)
+    root = np.sqrt(sig * sig + 4 * delta * delta)
+    h = 0.5 * (sig + root)
+    h23 = h ** (2.0 / 3.0)
+    E = float((F / (3 * h23)).sum())
+    dE_dh = -2.0 / 9.0 * F / (h23 * h)
+    dE_ds = dE_dh * 0.5 * (1 + sig / root)
+    if bezier is not None:
+        Minv, floor, weight = bezier
+        r = np.maximum(floor - _bezier3(sig, Minv), 0.0)
+        E += float(weight * (r * r).sum())
+        dE_ds = dE_ds + _bezier3(-2 * weight * r, Minv.T)
+    dF = 2.0 / (3 * h23)
+    Ga, Gb, Gc = dF * a + dE_ds * bc, dF * b + dE_ds * ca, dF * c + dE_ds * ab
+    # adjoint of the three tensor products
+    Gk = _along_k(Ga, Vk.T)
+    GX = _along_i(_along_j(Gk, Vj.T), Di.T)
+    GX += _along_i(_along_j(_along_k(Gb, Vk.T), Dj.T), Vi.T)
+    GX += _along_i(_along_j(_along_k(Gc, Dk.T), Vj.T), Vi.T)
+    Ge = np.moveaxis(GX.reshape(3, -1), 0, -1)  # (m n^3, 3) in the order of C.ravel()
+    idx = C.ravel()
+    G = np.stack([np.bincount(idx, weights=Ge[:, k], minlength=Xl.shape[0]) for k in range(3)], axis=1)
+    return E, G
+
+
+BEZIER_FLOOR = 0.02  # Bezier coefficients of det J pushed above this fraction of the typical det J
+BEZIER_WEIGHT = 10.0
+
+
+_DEBUG = False
+
+
+class _Timeout(Exception):
+    pass
+
+
+def _element_neighbourhood(cells: np.ndarray, seed: np.ndarray, layers: int, n_nodes: int) -> np.ndarray:
+    """(ne,) bool: the seed cells grown by `layers` layers of cells sharing a node."""
+    in_el = seed.copy()
+    for _ in range(layers):
+        node_in = np.zeros(n_nodes, dtype=bool)
+        node_in[cells[in_el].ravel()] = True
+        in_el = node_in[cells].any(axis=1)
+    return in_el
+
+
+def curved_validity(mesh: HexMesh, candidates: float = 0.3, depth: int = 3) -> np.ndarray:
+    """(ne,) lower bound of det J per element on [0, 1]^3 (Bezier bounds, adaptive), computed only
+    for the candidate cells whose nodal Jacobian ratio is below `candidates`; +inf elsewhere.
+    bound <= 0 marks an element that is (or could not be proven not to be) folded."""
+    from vesselhex.quality import jacobian_ratio
+
+    p = int(mesh.order)
+    out = np.full(mesh.n_cells, np.inf)
+    cand = np.flatnonzero(jacobian_ratio(mesh) < candidates)
+    for s in range(0, cand.size, 4096):
+        c = cand[s:s + 4096]
+        out[c] = det_bounds(element_nodes(mesh.points, mesh.cells[c], p), p, depth)[0]
+    return out
+
+
+def _tangent_frames(surface, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit tangent vectors (k, 3) each of the surface at points x (k, 3)."""
+    g = surface.gradient(x)
+    n = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t1 = np.cross(n, a)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    return t1, np.cross(n, t1)
+
+
+def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface=None,
+                    slide: bool = True, time_limit: float = 60.0, depth: int = 3) -> dict:
+    """Untangle the folded curved (p >= 2) elements of `mesh` in place (mesh.points).
+
+    Folded cells (Bezier lower bound of det J <= 0, see curved_validity) are grown by `layers`
+    layers; the nodes of that region that are on no boundary and in no cell outside it move to
+    minimise the untangling functional at (3p)^3 equispaced points per cell plus a penalty on
+    the Bezier coefficients of det J that are below a small positive floor.
+    If folds remain and `surface` (ImplicitSurface) is given with `slide`, the region's wall
+    nodes (not on caps) also move, in their tangent planes, and are projected back onto the
+    surface; the interior is then untangled again with them fixed. The best state found (fewest
+    uncertified cells, then largest minimum bound) is kept. Stops after `time_limit` seconds.
+    Returns {"before", "after": uncertified cells, "moved": interior nodes free, "slid": wall
+    nodes moved, "seconds"}."""
+    import time
+
+    t0 = time.perf_counter()
+    deadline = t0 + time_limit
+    p = int(mesh.order)
+    X = mesh.points
+    N = X.shape[0]
+    bound = curved_validity(mesh, depth=depth)
+    bad = bound <= 0
+    rep = {"before": int(bad.sum()), "after": int(bad.sum()), "moved": 0, "slid": 0, "seconds": 0.0}
+    if not bad.any():
+        rep["seconds"] = time.perf_counter() - t0
+        return rep
+    region = _element_neighbourhood(mesh.cells, bad, layers, N)
+    C = mesh.cells[region]
+    boundary = np.zeros(N, dtype=bool)
+    boundary[mesh.bfaces.ravel()] = True
+    cap = np.zeros(N, dtype=bool)
+    cap[mesh.bfaces[mesh.bface_tag != 1].ravel()] = True
+    outside = np.zeros(N, dtype=bool)
+    outside[mesh.cells[~region].ravel()] = True
+    used = np.unique(C)
+    loc = np.full(N, -1, dtype=np.int64)
+    loc[used] = np.arange(used.size)
+    Cl = loc[C]
+    free = loc[used[~boundary[used] & ~outside[used]]]
+    wall = loc[used[boundary[used] & ~cap[used] & ~outside[used]]]
+    # normalise lengths: median node spacing becomes 1 (energy scales like the samples' det)
+    scale = float(np.median(np.linalg.norm(X[C[:, 1]] - X[C[:, 0]], axis=1))) * p
+    origin = X[used].mean(axis=0)
+    Xl = (X[used] - origin) / scale
+    q = 3 * p  # the points whose det J values give the Bezier coefficients
+    t = np.linspace(0.0, 1.0, q)
+    Vt, Dt = lagrange_1d(p, t)
+    V, D = (Vt, Vt, Vt), (Dt, Dt, Dt)
+
+    def state_quality(Y):
+        b = det_bounds(element_nodes(Y, Cl, p), p, depth)[0]
+        return int(np.count_nonzero(b <= 0)), float(b.min())
+
+    best_q = state_quality(Xl)
+    best = Xl.copy()
+    typical = float(np.median(np.abs(_det_cof(_jacobian(element_nodes(Xl, Cl, p), V, D))[0])))
+    bezier = (_bernstein_inverse(q - 1), BEZIER_FLOOR * typical, BEZIER_WEIGHT / typical ** 2)
+
+    def run(Y, free_idx, tangent=None):
+        """Minimise over free_idx (3 dofs each) and, with tangent=(idx, t1, t2), slide nodes in
+        their tangent planes (such states are off the surface: not recorded as best)."""
+        nonlocal best, best_q
+        y0 = Y.copy()
+        nf = free_idx.size
+        for delta_f in (0.1, 0.02, 0.003):
+            delta = delta_f * typical
+
+            def f(z):
+                if time.perf_counter() > deadline:
+                    raise _Timeout
+                Y[free_idx] = z[:3 * nf].reshape(-1, 3)
+                if tangent is not None:
+                    idx, t1, t2 = tangent
+                    uv = z[3 * nf:].reshape(-1, 2)
+                    Y[idx] = y0[idx] + uv[:, :1] * t1 + uv[:, 1:] * t2
+                E, G = _ho_energy(Y, Cl, p, V, D, delta, bezier)
+                g = G[free_idx].ravel()
+                if tangent is not None:
+                    g = np.concatenate([g, np.stack([(G[idx] * t1).sum(1), (G[idx] * t2).sum(1)], 1).ravel()])
+                return E, g
+
+            z0 = Y[free_idx].ravel()
+            if tangent is not None:
+                idx, t1, t2 = tangent
+                d = Y[idx] - y0[idx]
+                z0 = np.concatenate([z0, np.stack([(d * t1).sum(1), (d * t2).sum(1)], 1).ravel()])
+            try:
+                minimize(f, z0, jac=True, method="L-BFGS-B", options={"maxiter": max_iter})
+            except _Timeout:
+                pass
+            qy = state_quality(Y)
+            if _DEBUG:
+                print("stage", delta_f, "slide" if tangent is not None else "fixed", qy, time.perf_counter() - t0)
+            if tangent is None and (qy[0], -qy[1]) < (best_q[0], -best_q[1]):
+                best_q, best = qy, Y.copy()
+            if qy[0] == 0 or time.perf_counter() > deadline:
+                break
+        return Y
+
+    Y = Xl.copy()
+    if free.size:
+        Y = run(Y, free)
+    slid = 0
+    if best_q[0] and slide and surface is not None and wall.size and time.perf_counter() < deadline:
+        Y = best.copy()
+        xw = Y[wall] * scale + origin
+        t1, t2 = _tangent_frames(surface, xw)
+        Y = run(Y, free, (wall, t1, t2))
+        xw = Y[wall] * scale + origin
+        proj = surface.project(xw, scale=np.full(wall.size, scale * 4))
+        Y[wall] = (proj.points - origin) / scale
+        slid = int(np.count_nonzero(np.linalg.norm(proj.points - X[used[wall]], axis=1) > 1e-9 * scale))
+        qy = state_quality(Y)
+        if _DEBUG:
+            print("projected", qy, slid)
+        if free.size and qy[0]:
+            Y = run(Y, free)
+        elif (qy[0], -qy[1]) < (best_q[0], -best_q[1]):
+            best_q, best = qy, Y.copy()
+        # the slid state only counts if the final fixed-wall pass kept it (best holds it then)
+    X[used] = best * scale + origin
+    moved = np.linalg.norm(best - Xl, axis=1) > 0
+    rep["after"] = int(np.count_nonzero(curved_validity(mesh, depth=depth) <= 0))
+    rep["moved"] = int(np.count_nonzero(moved[free]))
+    rep["slid"] = int(np.count_nonzero(moved[wall])) if slid else 0
+    rep["seconds"] = time.perf_counter() - t0
+    return rep
