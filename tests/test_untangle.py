@@ -1,8 +1,12 @@
-"""Local untangling: folded elements become valid, the boundary does not move."""
+"""Local untangling: folded elements become valid (gmsh's minDetJac for curved ones), the
+boundary does not move."""
 import numpy as np
+import pytest
 
 from meshfactory import structured_hex_mesh
-from vesselhex.mesh.untangle import _corner_dets, sub_hexes, untangle
+from vesselhex.io.msh import write_msh
+from vesselhex.mesh.untangle import (_corner_dets, _det_cof, _jacobian, curved_validity, det_bounds,
+                                     element_nodes, lagrange_1d, sub_hexes, untangle)
 
 
 def test_untangle_repairs_a_fold_and_keeps_the_boundary():
@@ -31,3 +35,63 @@ def test_untangle_leaves_a_valid_mesh_alone():
     rep = untangle(m)
     assert rep == {"before": 0, "after": 0, "moved": 0}
     assert np.array_equal(m.points, X0)
+
+
+# ---------------------------------------------------------------- curved elements (gmsh oracle)
+def gmsh_min_det_jac(api, mesh, path) -> np.ndarray:
+    """gmsh's minDetJac (Bezier bounds with adaptive subdivision) of every hexahedron."""
+    write_msh(path, mesh)
+    api.clear()
+    api.open(str(path))
+    types, _, _ = api.model.mesh.getElements(3)
+    assert len(types) == 1
+    tags = np.sort(np.asarray(api.model.mesh.getElementsByType(int(types[0]))[0], dtype=np.int64))
+    return np.asarray(api.model.mesh.getElementQualities(tags, "minDetJac"))
+
+
+def wall_node_pushed_in(p: int, depth: float) -> tuple:
+    """5^3 cube of order p whose wall face z = 0 has a high-order node of the middle element's
+    wall face (its centre for even p) pushed inwards by `depth` element sizes: the element folds
+    unless its interior nodes follow. Returns (mesh, pushed node)."""
+    n = 5
+    m = structured_hex_mesh(n, p)
+    k = n * p + 1
+    mid = n * p // 2
+    node = mid + k * mid
+    m.points[node, 2] += depth / n
+    return m, node
+
+
+@pytest.mark.parametrize("p", [2, 3])
+def test_curved_fold_untangled_valid_in_gmsh(gmsh_api, tmp_path, p):
+    m, node = wall_node_pushed_in(p, 0.7)
+    assert node in set(m.bfaces[m.bface_tag == 1].ravel().tolist())
+    X0 = m.points.copy()
+    before = gmsh_min_det_jac(gmsh_api, m, tmp_path / "before.msh")
+    assert np.count_nonzero(before <= 0) >= 1
+    # our Bezier certificate agrees with gmsh on which elements fold
+    bound = curved_validity(m)
+    assert np.array_equal(np.flatnonzero(bound <= 0), np.flatnonzero(before <= 0))
+    rep = untangle(m)
+    after = gmsh_min_det_jac(gmsh_api, m, tmp_path / "after.msh")
+    assert rep["before"] == np.count_nonzero(before <= 0) and rep["after"] == 0
+    assert np.all(after > 0), after.min()
+    boundary = np.unique(m.bfaces)
+    assert np.array_equal(m.points[boundary], X0[boundary])  # the wall is where it was
+    far = X0[:, 2] > 0.6 + 1e-9  # beyond the fold's element layer grown by two: untouched
+    assert np.array_equal(m.points[far], X0[far])
+    assert 0 < rep["moved"] and rep["seconds"] < 20
+
+
+def test_det_bounds_bracket_sampled_minimum():
+    """The Bezier lower bound is below every sampled det J and, refined, close to the minimum."""
+    m = structured_hex_mesh(2, 2, warp=0.5, bend=0.3)
+    X = element_nodes(m.points, m.cells, 2)
+    lo, sampled = det_bounds(X, 2, depth=0)
+    lo3, sampled3 = det_bounds(X, 2, depth=3)
+    assert np.all(lo <= sampled + 1e-15) and np.all(lo3 <= sampled3 + 1e-15)
+    assert np.all(lo3 >= lo - 1e-15)
+    # a fine sampling of det J never goes below the bound
+    V, D = lagrange_1d(2, np.linspace(0, 1, 21))
+    det = _det_cof(_jacobian(X, (V, V, V), (D, D, D)))[0].reshape(X.shape[0], -1).min(axis=1)
+    assert np.all(det >= lo3 - 1e-12)

@@ -156,8 +156,7 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
 
         saved = mesh.points.copy()
         with timer("untangle"):
-            # curved meshes: true high-order Jacobian; wall nodes may slide along the surface
-            untangled = untangle(mesh, surface=surface, time_limit=UNTANGLE_SECONDS)
+            untangled = untangle(mesh, time_limit=UNTANGLE_SECONDS)  # curved: true high-order Jacobian
             bad2, q2 = mesh_validity(mesh)
         if (bad2, -q2) < (bad, -qmin):
             bad, qmin = bad2, q2

@@ -9,8 +9,7 @@ original corner-tetrahedron form); for curved (p >= 2) elements J is the true Ja
 Lagrange map at a tensor grid of sample points, and validity is certified by Bezier bounds of
 det J (a polynomial of degree 3p - 1 per direction) with adaptive subdivision (Johnen, Remacle,
 Geuzaine 2013), the criterion gmsh's minDetJac uses. Wall and cap nodes, and nodes shared with
-elements outside the region, do not move; optionally, wall nodes slide along the surface
-(tangent-plane moves projected back onto it) when fixed walls leave folds.
+elements outside the region, do not move.
 """
 from __future__ import annotations
 
@@ -71,14 +70,13 @@ def _energy(X, H, delta):
     return float(E.sum()), G
 
 
-def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface=None, slide: bool = True,
-             time_limit: float = 60.0) -> dict:
+def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0) -> dict:
     """Untangle the folded elements of `mesh` in place (mesh.points): linear meshes through
-    the corner form (untangle_linear), curved ones through their true Jacobian (untangle_curved;
-    surface, slide and time_limit apply there). Returns the report of the one applied."""
+    the corner form (untangle_linear), curved ones through their true Jacobian (untangle_curved,
+    bounded by time_limit seconds). Returns the report of the one applied."""
     if int(mesh.order) == 1:
         return untangle_linear(mesh, layers, max_iter)
-    return untangle_curved(mesh, layers, max_iter, surface=surface, slide=slide, time_limit=time_limit)
+    return untangle_curved(mesh, layers, max_iter, time_limit=time_limit)
 
 
 def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300) -> dict:
@@ -338,15 +336,12 @@ def _ho_energy_chunk(Xl, C, p, V, D, delta, bezier=None):
     return E, G
 
 
-BEZIER_FLOOR = 0.02  # Bezier coefficients of det J pushed above this fraction of the typical det J
-BEZIER_WEIGHT = 10.0
+BEZIER_FLOOR = 0.05  # Bezier coefficients of det J pushed above this fraction of the typical det J
+BEZIER_WEIGHT = 1000.0  # strong: the certificate matters more than the shape term
 
 
-_DEBUG = False
-
-
-class _Timeout(Exception):
-    pass
+class _Stop(Exception):
+    """Raised inside the objective to end a minimisation (time out, or region certified)."""
 
 
 def _element_neighbourhood(cells: np.ndarray, seed: np.ndarray, layers: int, n_nodes: int) -> np.ndarray:
@@ -374,30 +369,19 @@ def curved_validity(mesh: HexMesh, candidates: float = 0.3, depth: int = 3) -> n
     return out
 
 
-def _tangent_frames(surface, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit tangent vectors (k, 3) each of the surface at points x (k, 3)."""
-    g = surface.gradient(x)
-    n = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
-    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    t1 = np.cross(n, a)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    return t1, np.cross(n, t1)
-
-
-def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface=None,
-                    slide: bool = True, time_limit: float = 60.0, depth: int = 3) -> dict:
+def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
+                    depth: int = 3, check_every: int = 25) -> dict:
     """Untangle the folded curved (p >= 2) elements of `mesh` in place (mesh.points).
 
     Folded cells (Bezier lower bound of det J <= 0, see curved_validity) are grown by `layers`
     layers; the nodes of that region that are on no boundary and in no cell outside it move to
     minimise the untangling functional at (3p)^3 equispaced points per cell plus a penalty on
-    the Bezier coefficients of det J that are below a small positive floor.
-    If folds remain and `surface` (ImplicitSurface) is given with `slide`, the region's wall
-    nodes (not on caps) also move, in their tangent planes, and are projected back onto the
-    surface; the interior is then untangled again with them fixed. The best state found (fewest
-    uncertified cells, then largest minimum bound) is kept. Stops after `time_limit` seconds.
-    Returns {"before", "after": uncertified cells, "moved": interior nodes free, "slid": wall
-    nodes moved, "seconds"}."""
+    the Bezier coefficients of det J below a small positive floor (L-BFGS, delta decreasing in
+    three stages). The region is checked every `check_every` evaluations and the run stops as
+    soon as every cell of it is certified; otherwise the best state found (fewest uncertified
+    cells, then largest minimum bound) is kept. Stops after `time_limit` seconds.
+    Returns {"before", "after": uncertified cells of the mesh, "moved": nodes moved, "region":
+    cells in the region, "seconds"}."""
     import time
 
     t0 = time.perf_counter()
@@ -405,110 +389,66 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface
     p = int(mesh.order)
     X = mesh.points
     N = X.shape[0]
-    bound = curved_validity(mesh, depth=depth)
-    bad = bound <= 0
-    rep = {"before": int(bad.sum()), "after": int(bad.sum()), "moved": 0, "slid": 0, "seconds": 0.0}
+    bad = curved_validity(mesh, depth=depth) <= 0
+    rep = {"before": int(bad.sum()), "after": int(bad.sum()), "moved": 0, "region": 0, "seconds": 0.0}
     if not bad.any():
         rep["seconds"] = time.perf_counter() - t0
         return rep
     region = _element_neighbourhood(mesh.cells, bad, layers, N)
     C = mesh.cells[region]
-    boundary = np.zeros(N, dtype=bool)
-    boundary[mesh.bfaces.ravel()] = True
-    cap = np.zeros(N, dtype=bool)
-    cap[mesh.bfaces[mesh.bface_tag != 1].ravel()] = True
-    outside = np.zeros(N, dtype=bool)
-    outside[mesh.cells[~region].ravel()] = True
+    fixed = np.zeros(N, dtype=bool)
+    fixed[mesh.bfaces.ravel()] = True
+    fixed[mesh.cells[~region].ravel()] = True
     used = np.unique(C)
     loc = np.full(N, -1, dtype=np.int64)
     loc[used] = np.arange(used.size)
     Cl = loc[C]
-    free = loc[used[~boundary[used] & ~outside[used]]]
-    wall = loc[used[boundary[used] & ~cap[used] & ~outside[used]]]
-    # normalise lengths: median node spacing becomes 1 (energy scales like the samples' det)
+    free = loc[used[~fixed[used]]]
+    rep["region"] = int(C.shape[0])
+    if free.size == 0:
+        rep["seconds"] = time.perf_counter() - t0
+        return rep
+    # lengths normalised (element size ~ 1), so that delta and the floor are relative
     scale = float(np.median(np.linalg.norm(X[C[:, 1]] - X[C[:, 0]], axis=1))) * p
     origin = X[used].mean(axis=0)
-    Xl = (X[used] - origin) / scale
+    X0 = (X[used] - origin) / scale
+    Y = X0.copy()
     q = 3 * p  # the points whose det J values give the Bezier coefficients
-    t = np.linspace(0.0, 1.0, q)
-    Vt, Dt = lagrange_1d(p, t)
+    Vt, Dt = lagrange_1d(p, np.linspace(0.0, 1.0, q))
     V, D = (Vt, Vt, Vt), (Dt, Dt, Dt)
-
-    def state_quality(Y):
-        b = det_bounds(element_nodes(Y, Cl, p), p, depth)[0]
-        return int(np.count_nonzero(b <= 0)), float(b.min())
-
-    best_q = state_quality(Xl)
-    best = Xl.copy()
-    typical = float(np.median(np.abs(_det_cof(_jacobian(element_nodes(Xl, Cl, p), V, D))[0])))
+    typical = float(np.median(np.abs(_det_cof(_jacobian(element_nodes(Y, Cl, p), V, D))[0])))
     bezier = (_bernstein_inverse(q - 1), BEZIER_FLOOR * typical, BEZIER_WEIGHT / typical ** 2)
 
-    def run(Y, free_idx, tangent=None):
-        """Minimise over free_idx (3 dofs each) and, with tangent=(idx, t1, t2), slide nodes in
-        their tangent planes (such states are off the surface: not recorded as best)."""
-        nonlocal best, best_q
-        y0 = Y.copy()
-        nf = free_idx.size
-        for delta_f in (0.1, 0.02, 0.003):
-            delta = delta_f * typical
+    def quality(Z):
+        b = det_bounds(element_nodes(Z, Cl, p), p, depth)[0]
+        return int(np.count_nonzero(b <= 0)), float(b.min())
 
-            def f(z):
-                if time.perf_counter() > deadline:
-                    raise _Timeout
-                Y[free_idx] = z[:3 * nf].reshape(-1, 3)
-                if tangent is not None:
-                    idx, t1, t2 = tangent
-                    uv = z[3 * nf:].reshape(-1, 2)
-                    Y[idx] = y0[idx] + uv[:, :1] * t1 + uv[:, 1:] * t2
-                E, G = _ho_energy(Y, Cl, p, V, D, delta, bezier)
-                g = G[free_idx].ravel()
-                if tangent is not None:
-                    g = np.concatenate([g, np.stack([(G[idx] * t1).sum(1), (G[idx] * t2).sum(1)], 1).ravel()])
-                return E, g
+    best_q, best = quality(Y), Y.copy()
+    calls = [0]
+    for delta_f in (0.1, 0.02, 0.003):
+        delta = delta_f * typical
 
-            z0 = Y[free_idx].ravel()
-            if tangent is not None:
-                idx, t1, t2 = tangent
-                d = Y[idx] - y0[idx]
-                z0 = np.concatenate([z0, np.stack([(d * t1).sum(1), (d * t2).sum(1)], 1).ravel()])
-            try:
-                minimize(f, z0, jac=True, method="L-BFGS-B", options={"maxiter": max_iter})
-            except _Timeout:
-                pass
-            qy = state_quality(Y)
-            if _DEBUG:
-                print("stage", delta_f, "slide" if tangent is not None else "fixed", qy, time.perf_counter() - t0)
-            if tangent is None and (qy[0], -qy[1]) < (best_q[0], -best_q[1]):
-                best_q, best = qy, Y.copy()
-            if qy[0] == 0 or time.perf_counter() > deadline:
-                break
-        return Y
+        def f(z):
+            Y[free] = z.reshape(-1, 3)
+            calls[0] += 1
+            if time.perf_counter() > deadline:
+                raise _Stop
+            if calls[0] % check_every == 0 and quality(Y)[0] == 0:
+                raise _Stop
+            E, G = _ho_energy(Y, Cl, p, V, D, delta, bezier)
+            return E, G[free].ravel()
 
-    Y = Xl.copy()
-    if free.size:
-        Y = run(Y, free)
-    slid = 0
-    if best_q[0] and slide and surface is not None and wall.size and time.perf_counter() < deadline:
-        Y = best.copy()
-        xw = Y[wall] * scale + origin
-        t1, t2 = _tangent_frames(surface, xw)
-        Y = run(Y, free, (wall, t1, t2))
-        xw = Y[wall] * scale + origin
-        proj = surface.project(xw, scale=np.full(wall.size, scale * 4))
-        Y[wall] = (proj.points - origin) / scale
-        slid = int(np.count_nonzero(np.linalg.norm(proj.points - X[used[wall]], axis=1) > 1e-9 * scale))
-        qy = state_quality(Y)
-        if _DEBUG:
-            print("projected", qy, slid)
-        if free.size and qy[0]:
-            Y = run(Y, free)
-        elif (qy[0], -qy[1]) < (best_q[0], -best_q[1]):
+        try:
+            minimize(f, Y[free].ravel(), jac=True, method="L-BFGS-B", options={"maxiter": max_iter})
+        except _Stop:
+            pass
+        qy = quality(Y)
+        if (qy[0], -qy[1]) < (best_q[0], -best_q[1]):
             best_q, best = qy, Y.copy()
-        # the slid state only counts if the final fixed-wall pass kept it (best holds it then)
-    X[used] = best * scale + origin
-    moved = np.linalg.norm(best - Xl, axis=1) > 0
+        if qy[0] == 0 or time.perf_counter() > deadline:
+            break
+    X[used[free]] = best[free] * scale + origin  # only free nodes: fixed ones keep their exact bits
     rep["after"] = int(np.count_nonzero(curved_validity(mesh, depth=depth) <= 0))
-    rep["moved"] = int(np.count_nonzero(moved[free]))
-    rep["slid"] = int(np.count_nonzero(moved[wall])) if slid else 0
+    rep["moved"] = int(np.count_nonzero(np.any(best[free] != X0[free], axis=1)))
     rep["seconds"] = time.perf_counter() - t0
     return rep
