@@ -349,19 +349,29 @@ def _centre_junctions(P: np.ndarray, rho: np.ndarray, V: np.ndarray, F: np.ndarr
     P = np.asarray(P, dtype=np.float64).copy()
     if len(P) == 0 or n_iter <= 0:
         return P
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    tree = igl.AABB()
+    tree.init(V, F)
+    N = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    start = P.copy()
     best = P.copy()
     best_d = np.full(len(P), -np.inf)
     for k in range(n_iter + 1):
-        s, _, C, _ = igl.signed_distance(P, V, F)
-        d = np.linalg.norm(P - C, axis=1)
-        depth = np.where(s < 0, d, -d)
+        d2, I, C = tree.squared_distance(V, F, P)
+        v = P - C
+        # side from the nearest face's normal (outward surface): cheap, exact away from edges;
+        # the winding number below certifies the result
+        inside = np.einsum("ij,ij->i", v, N[I]) <= 0
+        depth = np.where(inside, np.sqrt(d2), -np.sqrt(d2))
         better = depth > best_d
         best[better], best_d[better] = P[better], depth[better]
         if k == n_iter:
             break
-        u = (P - C) * np.where(s < 0, 1.0, -1.0)[:, None]
+        u = v * np.where(inside, 1.0, -1.0)[:, None]
         u /= np.linalg.norm(u, axis=1)[:, None] + 1e-300
         P = P + (0.3 * 0.75 ** k) * rho[:, None] * u
+    out = igl.winding_number(V, F, best) < 0.5
+    best[out] = start[out]
     return best
 
 
