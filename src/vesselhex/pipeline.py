@@ -121,8 +121,9 @@ def mesh_validity(mesh: HexMesh) -> tuple[int, float]:
 def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=None, timer=None,
                    terminal_planes=None, auto: bool = True):
     """Block structure + mesh; with `auto`, further block variants (block_variants) are tried while
-    the mesh has invalid elements, and the best one is kept; folds left are then untangled locally
-    (mesh.untangle, any order), kept only if the mesh gets better.
+    the mesh has invalid elements, and the best one is kept; folds left (sampled, or for curved
+    meshes not certified by Bezier bounds of det J) are then untangled locally (mesh.untangle, any
+    order), kept only if the mesh gets better.
     Returns (blocks, mesh, info) with info {"variant": index, "tried": [(invalid, min SJ), ...]}."""
     from vesselhex.errors import MeshingError
 
@@ -151,22 +152,27 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
         raise last_error
     bad, qmin, k, blocks, mesh = best
     untangled = None
-    if bad:
-        from vesselhex.mesh.untangle import untangle
+    from vesselhex.mesh.untangle import curved_validity, untangle
 
+    # curved elements: sampling misses folds between the samples; the Bezier certificate (the
+    # criterion of gmsh's minDetJac) does not
+    with timer("quality"):
+        unc = int(np.count_nonzero(curved_validity(mesh) <= 0)) if mesh.order > 1 else 0
+    if bad or unc:
         saved = mesh.points.copy()
         with timer("untangle"):
-            untangled = untangle(mesh, time_limit=UNTANGLE_SECONDS)  # curved: true high-order Jacobian
+            untangled = untangle(mesh, time_limit=UNTANGLE_SECONDS)
             bad2, q2 = mesh_validity(mesh)
-        if (bad2, -q2) < (bad, -qmin):
-            bad, qmin = bad2, q2
+        unc2 = untangled["after"] if mesh.order > 1 else 0
+        if (bad2, unc2, -q2) < (bad, unc, -qmin):
+            bad, unc, qmin = bad2, unc2, q2
         else:
             mesh.points[:] = saved
-    if bad:
+    if bad or unc:
         import warnings
 
-        warnings.warn(f"{bad} element(s) with a non-positive Jacobian remain (min scaled Jacobian {qmin:.3g}) "
-                      f"after trying {len(tried)} block variants", stacklevel=2)
+        warnings.warn(f"{max(bad, unc)} element(s) with a non-positive Jacobian remain (min scaled Jacobian "
+                      f"{qmin:.3g}) after trying {len(tried)} block variants", stacklevel=2)
     return blocks, mesh, {"variant": k, "tried": tried, "untangled": untangled}
 
 
