@@ -13,6 +13,8 @@ elements outside the region, do not move.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from scipy.optimize import minimize
 
@@ -167,11 +169,6 @@ def _tensor(Xe: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.n
     if A.ndim == 2:
         return np.einsum("ai,bj,ck,mkjid->mcbad", A, B, C, Xe, optimize=True)
     return np.einsum("mai,mbj,mck,mkjid->mcbad", A, B, C, Xe, optimize=True)
-
-
-def _tensor_adjoint(G: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """Transpose of _tensor with shared matrices: G (m, qk, qj, qi, 3) -> (m, n, n, n, 3)."""
-    return np.einsum("ai,bj,ck,mcbad->mkjid", A, B, C, G, optimize=True)
 
 
 def _jacobian(Xe: np.ndarray, V: tuple, D: tuple) -> np.ndarray:
@@ -382,8 +379,6 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
     cells, then largest minimum bound) is kept. Stops after `time_limit` seconds.
     Returns {"before", "after": uncertified cells of the mesh, "moved": nodes moved, "region":
     cells in the region, "seconds"}."""
-    import time
-
     t0 = time.perf_counter()
     deadline = t0 + time_limit
     p = int(mesh.order)
