@@ -160,3 +160,17 @@ def test_centre_junctions_reaches_the_inscribed_ball_centre(shape):
     d = np.sqrt(igl.point_mesh_squared_distance(out, V, F)[0])
     assert np.all(np.linalg.norm(out, axis=1) < 0.05), out
     assert np.all(d > 0.95)
+
+
+def test_centre_junctions_keeps_close_junctions_apart():
+    """Two junction points 0.5 apart in one unit sphere would both climb to its centre; bounded
+    moves keep them at least 0.2 x their first distance apart, each still deeper than before."""
+    V, F = igl.icosahedron()
+    V, F = igl.upsample(V, F, 4)
+    V = V / np.linalg.norm(V, axis=1)[:, None]
+    start = np.array([[0.25, 0.1, 0.0], [-0.25, 0.1, 0.0]])
+    out = _centre_junctions(start, np.ones(2), V, F, 16, max_move=np.full(2, 0.4 * 0.5))
+    assert np.linalg.norm(out[0] - out[1]) >= 0.2 * 0.5 - 1e-12
+    d0 = np.sqrt(igl.point_mesh_squared_distance(start, V, F)[0])
+    d1 = np.sqrt(igl.point_mesh_squared_distance(out, V, F)[0])
+    assert np.all(d1 > d0)

@@ -336,7 +336,7 @@ def _centre(dense: list[np.ndarray], r_branch: list[float], V: np.ndarray, F: np
 
 
 def _centre_junctions(P: np.ndarray, rho: np.ndarray, V: np.ndarray, F: np.ndarray,
-                      n_iter: int) -> np.ndarray:
+                      n_iter: int, max_move: np.ndarray | None = None) -> np.ndarray:
     """Junction points P (j, 3) moved up the wall distance to the local maximal inscribed ball.
 
     The refined position of a junction cluster is a surface centroid; where a side branch leaves
@@ -345,6 +345,9 @@ def _centre_junctions(P: np.ndarray, rho: np.ndarray, V: np.ndarray, F: np.ndarr
     from its nearest surface point, eta_k = 0.3 x 0.75^k (total travel < 1.2 rho, so a junction
     cannot leave its own tube); the deepest position met is kept (at the inscribed-ball centre
     the direction flips from side to side and the damped steps settle there).
+    max_move: optional (j,) bound on each point's displacement (two junctions closer than their
+    radii share one inscribed ball and would otherwise meet there).
+    V (n, 3), F (m, 3): closed, outward-oriented surface. Returns (j, 3).
     """
     P = np.asarray(P, dtype=np.float64).copy()
     if len(P) == 0 or n_iter <= 0:
@@ -370,6 +373,11 @@ def _centre_junctions(P: np.ndarray, rho: np.ndarray, V: np.ndarray, F: np.ndarr
         u = v * np.where(inside, 1.0, -1.0)[:, None]
         u /= np.linalg.norm(u, axis=1)[:, None] + 1e-300
         P = P + (0.3 * 0.75 ** k) * rho[:, None] * u
+    if max_move is not None:
+        step = best - start
+        L = np.linalg.norm(step, axis=1)
+        f = np.minimum(1.0, np.asarray(max_move, dtype=np.float64) / np.maximum(L, 1e-300))
+        best = start + f[:, None] * step
     out = igl.winding_number(V, F, best) < 0.5
     best[out] = start[out]
     return best
@@ -512,8 +520,15 @@ def extract_skeleton(
     junc = np.array([v for v in np.flatnonzero(alive) if len(adj[v]) >= 3], dtype=np.int64)
     if centre_iter > 0 and len(junc):
         rho = np.array([max(rad[j], float(np.median(rad[list(adj[j])]))) for j in junc])
+        # each moves less than 0.4 x the distance to the nearest other junction: close junctions
+        # (a split n-furcation, a short branch between two) stay apart
+        if len(junc) > 1:
+            gap = cKDTree(pos[junc]).query(pos[junc], k=2)[0][:, 1]
+            max_move = 0.4 * gap
+        else:
+            max_move = None
         pos = pos.copy()
-        pos[junc] = _centre_junctions(pos[junc], rho, Vs, Fs, 2 * centre_iter)
+        pos[junc] = _centre_junctions(pos[junc], rho, Vs, Fs, 2 * centre_iter, max_move)
         rad = rad.copy()
         rad[junc], _ = wall_distance(pos[junc], V0, F0, cap_faces)
     for path in _branches(adj, alive):
