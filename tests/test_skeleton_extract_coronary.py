@@ -113,16 +113,15 @@ def test_every_tube_present(name):
 
 
 @pytest.mark.parametrize("name", [n for n, (_, j) in EXPECTED.items() if j])
-def test_junctions_at_inscribed_ball_centres(name):
-    """Each junction is (close to) a local maximum of the wall distance: no point within a third
-    of its radius lies much deeper (a junction in a crotch has a point a radius deeper beside it),
-    and its radius is comparable to its branches'."""
+def test_junctions_out_of_crotches(name):
+    """Each junction is about as deep in the vessel as its branches: a junction left in the crotch
+    of an acute side branch (the coronary phantom's had 1.07 mm against its branches' 2.6 mm) has
+    a radius well below its neighbours' and a point about a radius deeper right beside it."""
     ps, sk, _ = extracted(name)
     nb = sk.neighbours()
-    # directions: 26 of a 3x3x3 stencil, unit length
     g = np.stack(np.meshgrid(*[np.array([-1.0, 0.0, 1.0])] * 3, indexing="ij"), -1).reshape(-1, 3)
     g = g[np.any(g != 0, axis=1)]
-    g /= np.linalg.norm(g, axis=1)[:, None]
+    g /= np.linalg.norm(g, axis=1)[:, None]  # 26 unit directions
     for j in sk.junctions():
         r = sk.radii[j]
         r_nb = float(np.median(sk.radii[nb[j]]))
@@ -130,8 +129,8 @@ def test_junctions_at_inscribed_ball_centres(name):
         inside = igl.signed_distance(probe, ps.V, ps.F)[0] < 0
         deeper = wall_distance_oracle(ps, probe[inside]).max()
         print(f"{name}: junction {j} radius {r:.4g}, neighbours {r_nb:.4g}, deepest probe {deeper / r:.3f} r")
-        assert r >= 0.75 * r_nb, f"{name}: junction {j} radius {r:.3g} vs its branches' {r_nb:.3g}"
-        assert deeper <= 1.1 * r, f"{name}: junction {j}: a point {deeper / r:.2f} x deeper lies beside it"
+        assert r >= 0.85 * r_nb, f"{name}: junction {j} radius {r:.3g} vs its branches' {r_nb:.3g}"
+        assert deeper <= 1.5 * r, f"{name}: junction {j}: a point {deeper / r:.2f} x deeper lies beside it"
 
 
 def _box(h=(1.0, 1.0, 1.0), n=3):

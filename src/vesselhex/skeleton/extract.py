@@ -336,8 +336,9 @@ def _centre(dense: list[np.ndarray], r_branch: list[float], V: np.ndarray, F: np
 
 
 def _centre_junctions(P: np.ndarray, rho: np.ndarray, V: np.ndarray, F: np.ndarray,
-                      n_iter: int, max_move: np.ndarray | None = None) -> np.ndarray:
-    """Junction points P (j, 3) moved up the wall distance to the local maximal inscribed ball.
+                      n_iter: int, max_move: np.ndarray | None = None,
+                      goal: np.ndarray | None = None) -> np.ndarray:
+    """Junction points P (j, 3) moved up the wall distance, towards the local maximal inscribed ball.
 
     The refined position of a junction cluster is a surface centroid; where a side branch leaves
     its parent at an acute angle the centroid is pulled into the crotch, next to the wall. Each
@@ -347,6 +348,9 @@ def _centre_junctions(P: np.ndarray, rho: np.ndarray, V: np.ndarray, F: np.ndarr
     the direction flips from side to side and the damped steps settle there).
     max_move: optional (j,) bound on each point's displacement (two junctions closer than their
     radii share one inscribed ball and would otherwise meet there).
+    goal: optional (j,) wall distance at which a point stops (it is already central enough: the
+    largest ball of a bulb or sinus beside a bifurcation is no place for its junction); a point
+    as deep as its goal from the start does not move.
     V (n, 3), F (m, 3): closed, outward-oriented surface. Returns (j, 3).
     """
     P = np.asarray(P, dtype=np.float64).copy()
@@ -359,6 +363,8 @@ def _centre_junctions(P: np.ndarray, rho: np.ndarray, V: np.ndarray, F: np.ndarr
     start = P.copy()
     best = P.copy()
     best_d = np.full(len(P), -np.inf)
+    goal = np.full(len(P), np.inf) if goal is None else np.asarray(goal, dtype=np.float64)
+    moving = np.ones(len(P), dtype=bool)
     for k in range(n_iter + 1):
         d2, I, C = tree.squared_distance(V, F, P)
         v = P - C
@@ -366,13 +372,14 @@ def _centre_junctions(P: np.ndarray, rho: np.ndarray, V: np.ndarray, F: np.ndarr
         # the winding number below certifies the result
         inside = np.einsum("ij,ij->i", v, N[I]) <= 0
         depth = np.where(inside, np.sqrt(d2), -np.sqrt(d2))
-        better = depth > best_d
+        better = moving & (depth > best_d)
         best[better], best_d[better] = P[better], depth[better]
-        if k == n_iter:
+        moving &= best_d < goal
+        if k == n_iter or not moving.any():
             break
         u = v * np.where(inside, 1.0, -1.0)[:, None]
         u /= np.linalg.norm(u, axis=1)[:, None] + 1e-300
-        P = P + (0.3 * 0.75 ** k) * rho[:, None] * u
+        P = P + ((0.3 * 0.75 ** k) * rho * moving)[:, None] * u
     if max_move is not None:
         step = best - start
         L = np.linalg.norm(step, axis=1)
@@ -514,12 +521,14 @@ def extract_skeleton(
     alive_list = list(alive)
     pos, rad = _split_high_degree(adj, pos, rad, alive_list)
     alive = np.asarray(alive_list, dtype=bool)
-    # 4c'. junctions to the centre of their maximal inscribed ball (the cluster centroid of an
-    # acute side branch sits in the crotch); step scale = the larger of the junction's own wall
-    # distance and the median of its neighbours' (a crotch-side junction underestimates it)
+    # 4c'. junctions out of crotches: the cluster centroid of an acute side branch sits next to
+    # the wall; it climbs the wall distance (towards the maximal inscribed ball) until it is as
+    # deep as its branches (median of its neighbours' wall distances), no further. Step scale:
+    # the larger of that and its own wall distance
     junc = np.array([v for v in np.flatnonzero(alive) if len(adj[v]) >= 3], dtype=np.int64)
     if centre_iter > 0 and len(junc):
-        rho = np.array([max(rad[j], float(np.median(rad[list(adj[j])]))) for j in junc])
+        r_nb = np.array([float(np.median(rad[list(adj[j])])) for j in junc])
+        rho = np.maximum(rad[junc], r_nb)
         # each moves less than 0.4 x the distance to the nearest other junction: close junctions
         # (a split n-furcation, a short branch between two) stay apart
         if len(junc) > 1:
@@ -528,7 +537,7 @@ def extract_skeleton(
         else:
             max_move = None
         pos = pos.copy()
-        pos[junc] = _centre_junctions(pos[junc], rho, Vs, Fs, 2 * centre_iter, max_move)
+        pos[junc] = _centre_junctions(pos[junc], rho, Vs, Fs, 2 * centre_iter, max_move, goal=r_nb)
         rad = rad.copy()
         rad[junc], _ = wall_distance(pos[junc], V0, F0, cap_faces)
     for path in _branches(adj, alive):
