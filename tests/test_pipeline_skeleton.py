@@ -23,6 +23,7 @@ from vesselhex.io.msh import write_msh
 from vesselhex.io.ordering import GMSH_HEX_TYPES, tensor_to_vtk_hex
 from vesselhex.io.vtu import write_vtu
 from vesselhex.mesh.generate import generate_mesh
+from vesselhex import pipeline
 from vesselhex.pipeline import build_and_mesh, DEFAULT_LEVEL, mesh_skeleton
 from vesselhex.skeleton import synthetic as S
 from vesselhex.skeleton.readers import read_skeleton
@@ -131,8 +132,10 @@ SYNTHAORTA_GAP = pytest.mark.xfail(reason="close supra-aortic branches: merged j
 @pytest.mark.parametrize("p", ORDERS)
 @pytest.mark.parametrize("case", SYNTH_CASES)
 @SYNTHAORTA_GAP
-def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, case, p):
-    # the product's automatic path (block variants, then untangling for linear meshes)
+def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, monkeypatch, case, p):
+    # the product's automatic path (block variants, then untangling), with the untangling bounded
+    # to 10 s a mesh (default 60 s) so that the 90 meshes of the matrix fit in CI time
+    monkeypatch.setattr(pipeline, "UNTANGLE_SECONDS", 10.0)
     sk, surface, _ = surface_and_blocks(f"synth_{case}")
     failures = []
     for n_el in N_ELS:
@@ -158,7 +161,8 @@ def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, case, p):
 @pytest.mark.shared_data
 @pytest.mark.slow
 @SYNTHAORTA_GAP
-def test_synthaorta_case1_quality_p1_n8():
+def test_synthaorta_case1_quality_p1_n8(monkeypatch):
+    monkeypatch.setattr(pipeline, "UNTANGLE_SECONDS", 10.0)
     sk, surface, _ = surface_and_blocks("synth_1")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

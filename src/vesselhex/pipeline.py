@@ -26,7 +26,9 @@ from vesselhex.skeleton.graph import Skeleton
 
 MAX_ORDER = 9  # gmsh's Lagrange hexahedra stop at order 9
 SURFACE_SUFFIXES = (".stl", ".obj", ".ply", ".vtp", ".vtk")
-UNTANGLE_SECONDS = 120.0  # time bound of the local untangling (large meshes, many folds)
+UNTANGLE_SECONDS = 60.0  # time bound of the local untangling (large meshes, many folds)
+PROXY_N_EL = 2  # block variants are ranked on a linear mesh with this many elements per block edge
+FULL_TRIES = 2  # ... and at most this many are meshed at the requested order and resolution
 DEFAULT_LEVEL = 0.25  # convolution iso-value: kernel support 1.5 radii, little blending between branches
 
 ProgressFn = Callable[[str, float], None]
@@ -97,13 +99,15 @@ def mesh_skeleton(skeleton: Skeleton, order: int = 2, n_el: int = 2, level: floa
 
 def block_variants(options: BlockOptions | None, n_junctions: int = 2) -> list[BlockOptions]:
     """The block-structure variants tried in turn until the mesh is valid: the given options,
-    then four-layer junction half-tubes, then (with two or more bifurcations) the other way of
+    then side-branch junctions centred the other way (off / on the parent's axis), then
+    four-layer junction half-tubes, then (with two or more bifurcations) the other way of
     handling close bifurcations."""
     base = options or BlockOptions()
-    alt_merge = dataclasses.replace(base, merge=0.0) if base.merge > 0 else dataclasses.replace(base, merge=1.5)
-    out = [base, dataclasses.replace(base, junction_layers=4 if base.junction_layers == 2 else 2)]
+    out = [base,
+           dataclasses.replace(base, side=0.0 if base.side > 0 else 0.6),
+           dataclasses.replace(base, junction_layers=4 if base.junction_layers == 2 else 2)]
     if n_junctions >= 2:
-        out += [alt_merge, dataclasses.replace(alt_merge, junction_layers=4 if base.junction_layers == 2 else 2)]
+        out.append(dataclasses.replace(base, merge=0.0 if base.merge > 0 else BlockOptions.merge))
     return out
 
 
@@ -131,10 +135,31 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     variants = (block_variants(block_options, len(skeleton.junctions())) if auto
                 else [block_options or BlockOptions()])
     best, tried, last_error = None, [], None
-    for k, opt in enumerate(variants):
+    ranked, built = list(range(len(variants))), {}
+    if len(variants) > 1 and order * n_el > PROXY_N_EL:
+        # rank the variants on a cheap mesh (linear, PROXY_N_EL elements per block edge) and mesh
+        # at the requested resolution only the most promising ones
+        score = []
+        for k, opt in enumerate(variants):
+            try:
+                with timer("blocks"):
+                    built[k] = build_blocks(skeleton, surface, opt, terminal_planes=terminal_planes)
+                with timer("mesh"):
+                    proxy = generate_mesh(built[k], surface, order=1, n_el=PROXY_N_EL)
+            except MeshingError as exc:
+                last_error = last_error or exc
+                continue
+            with timer("quality"):
+                bad, qmin = mesh_validity(proxy)
+            score.append((bad, -qmin, k))
+            if bad == 0 and k == 0:
+                break
+        ranked = [k for _, _, k in sorted(score)][:FULL_TRIES]
+    for k in ranked:
+        opt = variants[k]
         try:
             with timer("blocks"):
-                blocks = build_blocks(skeleton, surface, opt, terminal_planes=terminal_planes)
+                blocks = built[k] if k in built else build_blocks(skeleton, surface, opt, terminal_planes=terminal_planes)
             with timer("mesh"):
                 mesh = generate_mesh(blocks, surface, order=order, n_el=n_el, progress=progress)
         except MeshingError as exc:

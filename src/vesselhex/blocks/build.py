@@ -51,6 +51,10 @@ class BlockOptions:
     sharp:       junctions whose two closest branches diverge by less than this angle (deg) are
                  centred further towards the carina (0 disables);
     carina:      ... that far (in branch radii) before the carina.
+    side:        T-like bifurcations whose thinnest branch is thinner than side x the other two (a
+                 side branch leaving a through-going parent) are centred off the parent's axis,
+                 side_depth x the side branch's radius inside the parent's wall: the junction's
+                 footprint along the parent is then set by the side branch (0 disables).
     inlet:       skeleton point id of the inlet terminal (default: the terminal of largest radius,
                  or the one named "inlet" in the skeleton).
     """
@@ -64,6 +68,8 @@ class BlockOptions:
     junction_layers: int = 2
     sharp: float = 50.0
     carina: float = 1.5
+    side: float = 0.0
+    side_depth: float = 1.2
     inlet: int | None = None
 
     def check(self) -> None:
@@ -300,6 +306,8 @@ def _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt):
     newP, newR = [P], [R]
     n = len(P)
     for hub in hubs:
+        if any(v > 0 for v in hub["prefix"].values()):
+            continue  # a merged hub: its narrow sectors are branches leaving side by side, not a crotch
         f = _hub_frame(P, R, paths, hub)
         order = [int(k) for k in f["order"]]
         sect = [((f["ang"][order[(k + 1) % len(order)]] - f["ang"][order[k]]) % (2 * np.pi), k)
@@ -346,6 +354,72 @@ def _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt):
     P = np.concatenate(newP)
     R = np.concatenate(newR)
     deg2 = np.concatenate([deg, np.zeros(n - len(deg), dtype=deg.dtype)])
+    for hub in hubs:
+        deg2[hub["point"]] = max(deg2[hub["point"]], len(hub["out"]))
+        if "advanced_from" in hub:
+            deg2[hub["advanced_from"]] = 2
+    return P, R, deg2
+
+
+def _offset_side_junctions(P, R, deg, paths, hubs, opt):
+    """Centre side-branch bifurcations near the parent's wall.
+
+    At a bifurcation whose thinnest branch k (radius r_k) is thinner than opt.side x the other
+    two (radius >= r_p), leaves them at more than 60 deg while they continue each other (more than
+    120 deg apart), the centre moves from X to X' = X + (r_p - opt.side_depth r_k) v, v the side
+    branch's direction made normal to the parent's axis. Seen from X', the parent's half-sections
+    facing the side branch are short, so the parent's first sections can stand about one side
+    branch radius from the opening instead of one parent radius, and side branches closer than
+    the parent's diameter each keep a junction of their own. The parent's branches run on from X'
+    through X; the side branch starts at X' (its points within half its radius of X' dropped)."""
+    if opt.side <= 0:
+        return P, R, deg
+    n0 = len(P)
+    for hub in hubs:
+        if len(hub["out"]) != 3 or "advanced_from" in hub:
+            continue
+        r_out = np.array([float(R[o]) for o in hub["out"]])
+        k = int(np.argmin(r_out))
+        others = [s_ for s_ in range(3) if s_ != k]
+        r_p = float(r_out[others].min())
+        r_k = float(r_out[k])
+        if r_k >= opt.side * r_p:
+            continue
+        f = _hub_frame(P, R, paths, hub)
+        u = f["u"]
+        if (u[others[0]] @ u[others[1]] > np.cos(np.radians(120.0))
+                or max(u[k] @ u[others[0]], u[k] @ u[others[1]]) > np.cos(np.radians(60.0))):
+            continue
+        axis = u[others[0]] - u[others[1]]
+        axis /= np.linalg.norm(axis)
+        v = u[k] - (u[k] @ axis) * axis
+        v /= np.linalg.norm(v)
+        shift = r_p - opt.side_depth * r_k
+        if shift < 0.2 * r_k:
+            continue
+        Xn = f["X"] + shift * v
+        idx = len(P)
+        P = np.concatenate([P, Xn[None]])  # at once: the next hub's frame may use this point
+        R = np.concatenate([R, [R[hub["point"]]]])
+        old = hub["point"]
+        for slot, (b, end) in hub["branch_end"].items():
+            path = paths[b]
+            if slot == k:
+                seq = path if end == 0 else path[::-1]
+                far = np.linalg.norm(P[seq[1:]] - Xn, axis=1) > 0.5 * r_k
+                keep = seq[1:][np.maximum.accumulate(far)] if far.any() else seq[-1:]
+                seq = np.concatenate([[idx], keep])
+                path = seq if end == 0 else seq[::-1]
+            else:
+                path = np.concatenate([[idx], path]) if end == 0 else np.concatenate([path, [idx]])
+                hub["prefix"][slot] = hub["prefix"].get(slot, 0.0) + shift
+            paths[b] = path
+        hub["point"] = idx
+        hub["advanced_from"] = int(old)
+        hub["side_slots"] = [k]
+    if len(P) == n0:
+        return P, R, deg
+    deg2 = np.concatenate([deg, np.zeros(len(P) - len(deg), dtype=deg.dtype)])
     for hub in hubs:
         deg2[hub["point"]] = max(deg2[hub["point"]], len(hub["out"]))
         if "advanced_from" in hub:
@@ -422,7 +496,20 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     paths = branch_paths(sk)
     P, R, deg, paths, hubs = _hubs(sk, paths, opt)
     P, R, deg = _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt)
-    lines = [Polyline(P[p], _branch_radii(R, p, deg)) for p in paths]
+    P, R, deg = _offset_side_junctions(P, R, deg, paths, hubs, opt)
+    radii = [_branch_radii(R, p, deg) for p in paths]
+    for hub in hubs:  # inside a merged cluster a branch keeps the radius it leaves the cluster with
+        for slot, (b, end) in hub["branch_end"].items():
+            pre = hub["prefix"].get(slot, 0.0)
+            if pre <= 0:
+                continue
+            pts = P[paths[b]] if end == 0 else P[paths[b]][::-1]
+            s_ = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            k = int(np.searchsorted(s_, pre * (1 + 1e-9)))
+            if k < len(s_):
+                r = radii[b] if end == 0 else radii[b][::-1]
+                r[:k] = r[k]
+    lines = [Polyline(P[p], r) for p, r in zip(paths, radii)]
     for hub in hubs:  # a merged cluster's branches start inside it: no section before they leave it
         for slot, (b, end) in hub["branch_end"].items():
             hub.setdefault("inside", {})[slot] = hub["prefix"].get(slot, 0.0)
@@ -678,19 +765,38 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
     """Distance from each junction along each of its branches to the branch's first section."""
     out = {}
     queries = []  # (key, pl, reversed, t candidates)
+    def exit_of(info, slot):
+        # where the branch leaves its hub (after the part inside a merged cluster): position,
+        # radius, and its direction over the next radius (where its first section can stand)
+        b, end = info["branch_end"][slot]
+        pl = lines[b]
+        inside = info.get("inside", {}).get(slot, 0.0)
+        t = np.array([inside, inside + float(pl.r[1] if end == 0 else pl.r[-2])])
+        pos, rad, _ = pl.at(t if end == 0 else pl.length - t)
+        r = float(rad[0]) if inside > 0 else float(pl.r[1] if end == 0 else pl.r[-2])
+        d = pos[1] - pos[0]
+        return pos[0], r, d / max(np.linalg.norm(d), 1e-300)
+
     for info in jinfo:
-        u = info["u"]
+        exits = {slot: exit_of(info, slot) for slot in info["branch_end"]}
+        u = {slot: e[2] for slot, e in exits.items()}
         for slot, (b, end) in info["branch_end"].items():
             pl = lines[b]
-            r_i = float(pl.r[1] if end == 0 else pl.r[-2])
+            x_i, r_i, _ = exits[slot]
             geo = 0.0
             for other, (b2, end2) in info["branch_end"].items():
                 if other == slot:
                     continue
-                r_j = float(lines[b2].r[1] if end2 == 0 else lines[b2].r[-2])
+                x_j, r_j, _ = exits[other]
+                if np.linalg.norm(x_i - x_j) > r_i + r_j:
+                    continue  # they leave a merged hub at separate places: no common apex
                 cos = float(np.clip(u[slot] @ u[other], -1, 1))
                 sin = max(np.sqrt(1 - cos * cos), 0.05)
-                geo = max(geo, (r_j + r_i * cos) / sin)
+                g = (r_j + r_i * cos) / sin
+                # branches leaving backwards: j is a half-tube from X, cleared within about r_j
+                geo = max(geo, min(g, r_j) if cos < 0 else g)
+            if slot in info.get("side_slots", ()):  # centred inside the parent, near its wall
+                geo = (opt.side_depth + 0.5) * r_i
             other_end = paths[b][-1] if end == 0 else paths[b][0]
             tmax = (0.5 if deg[other_end] >= 3 else 0.9) * pl.length
             inside = info.get("inside", {}).get(slot, 0.0)
@@ -823,6 +929,15 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
                 v = x - X
                 return np.array([v @ b0, v @ b1])
 
+            # the sector is the angle between the two fins (centre to section centres); for a
+            # centre off the parent's axis the half-sections' spans are their real ones (centre to apex)
+            vi, vj = pr(secs[0][0]) - pr(X), pr(secs[1][0]) - pr(X)
+            sector = (np.arctan2(vj[1], vj[0]) - np.arctan2(vi[1], vi[0])) % (2 * np.pi)
+            if "side_slots" in info:
+                foot = []
+                for v_, a_ in ((vi, apex[2 * p_i]), (vj, apex[2 * p_i + 1])):
+                    va = pr(a_) - pr(X)
+                    foot.append(abs(np.arctan2(v_[0] * va[1] - v_[1] * va[0], v_ @ va)))
             ok = foot[0] + foot[1] <= kappa * sector if kappa > 0 else True
             if ok and hw[p_i]:
                 W = X + tw[p_i] * np.asarray(md[p_i])
