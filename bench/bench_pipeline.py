@@ -4,7 +4,11 @@ Per stage wall time and the peak resident memory (ru_maxrss) of a fresh process 
 so that every configuration's peak is its own. Default input: SynthAorta case 1 (../shared/data);
 --arch uses the built-in aortic arch, and so does a missing data folder (said in the output).
 
-Run: .venv/bin/python bench/bench_pipeline.py [--configs 1x8,3x12] [--case 1] [--arch] [--keep DIR]
+With --auto the product's automatic path is timed (pipeline.build_and_mesh: block variants ranked
+on a cheap proxy, validity checks, untangling where the mesh folds), as `vesselhex mesh` runs it;
+"blocks" and "mesh" then add up every variant tried.
+
+Run: .venv/bin/python bench/bench_pipeline.py [--configs 1x8,3x12] [--case 1] [--arch] [--auto] [--keep DIR]
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("VESSELHEX_DATA", ROOT.parent / "shared" / "data"))
-STAGES = ("read", "surface", "blocks", "mesh", "quality", "write_msh", "write_vtu")
+STAGES = ("read", "surface", "blocks", "mesh", "validity", "untangle", "quality", "write_msh", "write_vtu")
 TARGET_S, TARGET_GB = 20.0, 4.0  # for p=3, n_el=12
 
 
@@ -28,7 +32,7 @@ def peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
 
 
-def worker(source: str, order: int, n_el: int, out_dir: Path) -> dict:
+def worker(source: str, order: int, n_el: int, out_dir: Path, auto: bool = False) -> dict:
     """One configuration, in this (fresh) process. Returns timings (s) and sizes."""
     import warnings
 
@@ -58,10 +62,25 @@ def worker(source: str, order: int, n_el: int, out_dir: Path) -> dict:
     t_import = time.perf_counter() - t_start
     sk = stage("read", lambda: aortic_arch() if source == "arch" else read_skeleton(source))
     surface = stage("surface", lambda: ConvolutionSurface(sk, level=DEFAULT_LEVEL))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        blocks = stage("blocks", lambda: build_blocks(sk, surface))
-    mesh = stage("mesh", lambda: generate_mesh(blocks, surface, order=order, n_el=n_el))
+    if auto:
+        from vesselhex.pipeline import Timer, build_and_mesh
+
+        timer = Timer()
+        c0 = time.process_time()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            blocks, mesh, _ = build_and_mesh(sk, surface, order, n_el, timer=timer)
+        c_all = time.process_time() - c0
+        for name, key in (("blocks", "blocks"), ("mesh", "mesh"), ("validity", "quality"), ("untangle", "untangle")):
+            if key in timer.t:
+                t[name] = timer.t[key]
+                cpu[name] = c_all * timer.t[key] / max(sum(timer.t.values()), 1e-300)  # shared out
+                rss[name] = peak_mb()
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            blocks = stage("blocks", lambda: build_blocks(sk, surface))
+        mesh = stage("mesh", lambda: generate_mesh(blocks, surface, order=order, n_el=n_el))
     report = stage("quality", lambda: quality_report(mesh))
     msh = out_dir / f"bench_p{order}_n{n_el}.msh"
     vtu = out_dir / f"bench_p{order}_n{n_el}.vtu"
@@ -77,8 +96,8 @@ def worker(source: str, order: int, n_el: int, out_dir: Path) -> dict:
             "n_invalid": report["scaled_jacobian"]["n_invalid"]}
 
 
-def run_config(source: str, order: int, n_el: int, out_dir: Path) -> dict:
-    cmd = [sys.executable, __file__, "--worker", source, str(order), str(n_el), str(out_dir)]
+def run_config(source: str, order: int, n_el: int, out_dir: Path, auto: bool = False) -> dict:
+    cmd = [sys.executable, __file__, "--worker", source, str(order), str(n_el), str(out_dir), str(int(auto))]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -129,12 +148,14 @@ def print_table(results: list[dict], label: str) -> None:
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
         source, order, n_el, out_dir = sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), Path(sys.argv[5])
-        print(json.dumps(worker(source, order, n_el, out_dir)))
+        print(json.dumps(worker(source, order, n_el, out_dir, auto=sys.argv[6] == "1")))
         return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", default="1x8,3x12", help="comma list of ORDERxN_EL (default 1x8,3x12)")
     ap.add_argument("--case", type=int, default=1, help="SynthAorta case (default 1)")
     ap.add_argument("--arch", action="store_true", help="use the built-in aortic arch skeleton")
+    ap.add_argument("--auto", action="store_true",
+                    help="time the automatic path (block variants, validity, untangling) as the CLI runs it")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the written files in DIR")
     args = ap.parse_args()
     skel = DATA / "synthaorta" / "skeletons" / f"SkeletonNodes_{args.case}.bin"
@@ -148,8 +169,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="vesselhex-bench-") as tmp:
         out_dir = Path(args.keep) if args.keep else Path(tmp)
         out_dir.mkdir(parents=True, exist_ok=True)
-        results = [run_config(source, p, k, out_dir) for p, k in configs]
-        print_table(results, label)
+        results = [run_config(source, p, k, out_dir, args.auto) for p, k in configs]
+        print_table(results, label + (", automatic path" if args.auto else ", one block structure"))
 
 
 if __name__ == "__main__":

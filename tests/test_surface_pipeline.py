@@ -95,23 +95,25 @@ def local_radius(sk, x: np.ndarray) -> np.ndarray:
     return R[cKDTree(P).query(x)[1]]
 
 
-# Known gaps (issue "From a triangulated vessel surface" stays open): the carotid's junction blocks
-# fold near the bulb and miss part of it; the coronary phantom's skeleton misses one tube (its
-# branches are tubes pushed into their parents, with internal walls at the joins).
-KNOWN_GAPS = {"carotid-bifurcation-metres": "carotid bulb: junction blocks fold / miss part of the bulb",
-              "coronary-phantom": "coronary phantom: skeleton misses a tube; junction blocks fold"}
+# Known gap (issue "From a triangulated vessel surface" stays open): the coronary phantom's tubes
+# are pushed into their parents, leaving thin slits in the input surface at two joins (gaps under
+# 0.2 r wide and about 0.7 r deep, about 0.05% of the wall): no mesh wall at 2 elements per block
+# edge follows them (fidelity), and one curved element next to the slit at the second bifurcation
+# folds at p = 2.
+KNOWN_GAPS = {("coronary-phantom", "fidelity"): "coronary phantom: thin slits in the input surface at two joins",
+              ("coronary-phantom", "valid", 2): "coronary phantom: a p=2 element folds next to a slit"}
 
 
-def _known_gap(request, name):
-    if name in KNOWN_GAPS:
-        request.applymarker(pytest.mark.xfail(reason=KNOWN_GAPS[name], strict=False))
+def _known_gap(request, *key):
+    if key in KNOWN_GAPS:
+        request.applymarker(pytest.mark.xfail(reason=KNOWN_GAPS[key], strict=False))
 
 
 # ------------------------------------------------------------------------------ validity
 @pytest.mark.parametrize("p", [1, 2])
 @pytest.mark.parametrize("name", SURFACES)
 def test_surface_meshes_valid_in_gmsh(gmsh_api, tmpdir_str, tmp_path, name, p, request):
-    _known_gap(request, name)
+    _known_gap(request, name, "valid", p)
     r, w = run(name, p, tmpdir_str)
     out = tmp_path / f"{name}_p{p}.msh"
     write_msh(out, r.mesh)
@@ -157,7 +159,7 @@ def test_terminals_and_junctions(tmpdir_str, name):
 # ------------------------------------------------------------------------------ fidelity
 @pytest.mark.parametrize("name", SURFACES)
 def test_wall_fidelity(tmpdir_str, name, request):
-    _known_gap(request, name)
+    _known_gap(request, name, "fidelity")
     r, _ = run(name, 2, tmpdir_str)
     ps = prepare_surface(surface_file(name))
     Vw, Fw = ps.V, ps.F[ps.wall_faces]
