@@ -55,6 +55,9 @@ class BlockOptions:
                  side branch leaving a through-going parent) are centred off the parent's axis,
                  side_depth x the side branch's radius inside the parent's wall: the junction's
                  footprint along the parent is then set by the side branch (0 disables).
+    side_merged: also centre merged hubs whose extra branches are all thin side branches leaving
+                 to the same side of the parent (side by side) off the parent's axis (experimental:
+                 on the SynthAorta arches it folds more than the on-axis hub).
     inlet:       skeleton point id of the inlet terminal (default: the terminal of largest radius,
                  or the one named "inlet" in the skeleton).
     """
@@ -70,6 +73,7 @@ class BlockOptions:
     carina: float = 1.5
     side: float = 0.0
     side_depth: float = 1.2
+    side_merged: bool = False
     inlet: int | None = None
 
     def check(self) -> None:
@@ -362,37 +366,46 @@ def _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt):
 
 
 def _offset_side_junctions(P, R, deg, paths, hubs, opt):
-    """Centre side-branch bifurcations near the parent's wall.
+    """Centre side-branch junctions near the parent's wall.
 
-    At a bifurcation whose thinnest branch k (radius r_k) is thinner than opt.side x the other
-    two (radius >= r_p), leaves them at more than 60 deg while they continue each other (more than
-    120 deg apart), the centre moves from X to X' = X + (r_p - opt.side_depth r_k) v, v the side
-    branch's direction made normal to the parent's axis. Seen from X', the parent's half-sections
-    facing the side branch are short, so the parent's first sections can stand about one side
-    branch radius from the opening instead of one parent radius, and side branches closer than
-    the parent's diameter each keep a junction of their own. The parent's branches run on from X'
-    through X; the side branch starts at X' (its points within half its radius of X' dropped)."""
+    At a junction whose two thickest branches (radius >= r_p) continue each other (more than
+    120 deg apart) and whose other branches k (radii r_k) are all thinner than opt.side x r_p and
+    leave the parent at more than 60 deg (one side branch, or several side by side in a merged
+    hub), the centre moves from X to X' = X + (r_p - opt.side_depth max r_k) v, v the mean side
+    branch direction made normal to the parent's axis. Seen from X', the parent's half-sections
+    facing the side branches are short, so the parent's first sections can stand about one side
+    branch radius from the opening instead of one parent radius, and the reference line is a
+    chord near the wall rather than a parent diameter. The parent's branches run on from X'
+    through X; each side branch starts at X' and continues with its own points beyond X' (those
+    inside a merged cluster dropped)."""
     if opt.side <= 0:
         return P, R, deg
     n0 = len(P)
-    for hub in hubs:
-        if len(hub["out"]) != 3 or "advanced_from" in hub:
+    # frames before any centre moves: a moved neighbour would bend the parent's direction here
+    frames = [_hub_frame(P, R, paths, hub) for hub in hubs]
+    for hub, f in zip(hubs, frames):
+        nout = len(hub["out"])
+        if "advanced_from" in hub or (nout > 3 and not opt.side_merged):
             continue
         r_out = np.array([float(R[o]) for o in hub["out"]])
-        k = int(np.argmin(r_out))
-        others = [s_ for s_ in range(3) if s_ != k]
-        r_p = float(r_out[others].min())
-        r_k = float(r_out[k])
+        order = np.argsort(-r_out, kind="stable")
+        par = [int(order[0]), int(order[1])]
+        side = [s_ for s_ in range(nout) if s_ not in par]
+        r_p = float(r_out[par].min())
+        r_k = float(r_out[side].max())
         if r_k >= opt.side * r_p:
             continue
-        f = _hub_frame(P, R, paths, hub)
         u = f["u"]
-        if (u[others[0]] @ u[others[1]] > np.cos(np.radians(120.0))
-                or max(u[k] @ u[others[0]], u[k] @ u[others[1]]) > np.cos(np.radians(60.0))):
+        if (u[par[0]] @ u[par[1]] > np.cos(np.radians(120.0))
+                or max(float(u[k] @ u[p_]) for k in side for p_ in par) > np.cos(np.radians(45.0))):
             continue
-        axis = u[others[0]] - u[others[1]]
+        axis = u[par[0]] - u[par[1]]
         axis /= np.linalg.norm(axis)
-        v = u[k] - (u[k] @ axis) * axis
+        vk = u[side] - (u[side] @ axis)[:, None] * axis
+        vk /= np.linalg.norm(vk, axis=1, keepdims=True)
+        v = vk.sum(axis=0)
+        if np.linalg.norm(v) < 1e-6 or np.min(vk @ (v / np.linalg.norm(v))) < 0.5:
+            continue  # side branches leaving to different sides of the parent
         v /= np.linalg.norm(v)
         shift = r_p - opt.side_depth * r_k
         if shift < 0.2 * r_k:
@@ -404,19 +417,25 @@ def _offset_side_junctions(P, R, deg, paths, hubs, opt):
         old = hub["point"]
         for slot, (b, end) in hub["branch_end"].items():
             path = paths[b]
-            if slot == k:
+            if slot in side:
                 seq = path if end == 0 else path[::-1]
-                far = np.linalg.norm(P[seq[1:]] - Xn, axis=1) > 0.5 * r_k
-                keep = seq[1:][np.maximum.accumulate(far)] if far.any() else seq[-1:]
+                pre = hub["prefix"].get(slot, 0.0)
+                s_ = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P[seq], axis=0), axis=1))])
+                j0 = int(np.searchsorted(s_, pre * (1 + 1e-9) + 1e-12))
+                rest = seq[max(j0, 1):]
+                rk = float(R[hub["out"][slot]])
+                far = ((P[rest] - Xn) @ v > 0.25 * rk) & (np.linalg.norm(P[rest] - Xn, axis=1) > 0.5 * rk)
+                keep = rest[np.maximum.accumulate(far)] if far.any() else seq[-1:]
                 seq = np.concatenate([[idx], keep])
                 path = seq if end == 0 else seq[::-1]
+                hub["prefix"][slot] = 0.0
             else:
                 path = np.concatenate([[idx], path]) if end == 0 else np.concatenate([path, [idx]])
                 hub["prefix"][slot] = hub["prefix"].get(slot, 0.0) + shift
             paths[b] = path
         hub["point"] = idx
         hub["advanced_from"] = int(old)
-        hub["side_slots"] = [k]
+        hub["side_slots"] = side
     if len(P) == n0:
         return P, R, deg
     deg2 = np.concatenate([deg, np.zeros(len(P) - len(deg), dtype=deg.dtype)])
@@ -839,13 +858,16 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
 
 
 def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: float = 0.85,
-                         max_iter: int = 80):
+                         max_iter: int = 80, min_share: float = 0.5):
     """Push first sections out along their branches until every half-tube of every junction can be
     laid out without folding. Seen along the reference line (projection onto the plane normal to d),
     the half-tube between consecutive branches i, j is two quads (M, C_i, A_i, W) and (M, W, A_j, C_j):
     M the junction centre, C the section centres, A the apexes of the facing half-sections and W the
     middle section's wall point, on the wall along the bisector of the apexes. Both quads must be
-    convex, and the half-sections' angular footprints atan(r_i / |C_i - M|) must fit in kappa x sector."""
+    convex, and the half-sections' angular footprints atan(r_i / |C_i - M|) must fit in kappa x sector.
+    Where the footprints overlap only because the other branch is wide and cannot move further
+    (capped), a branch whose footprint is below min_share x the other's is not pushed: its stem would
+    grow long (the long stems' blocks fold inside) while its share of the sector hardly changes."""
     def tmax_of(b, end):
         other = paths[b][-1] if end == 0 else paths[b][0]
         return (0.5 if deg[other] >= 3 else 0.9) * lines[b].length
@@ -873,10 +895,15 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
         z = [cross2(q[k], q[(k + 1) % 4], q[(k + 2) % 4]) for k in range(4)]
         return min(z) > 0
 
-    def grow(ends, weight):
+    def grow(ends, weight, overlap=False):
+        capped = [D[e] >= tmax_of(*e) * (1 - 1e-9) for e in ends]
         for idx in np.argsort(weight)[::-1]:
             b, end = ends[idx]
             cap = tmax_of(b, end)
+            if overlap and capped[1 - idx] and weight[idx] < min_share * weight[1 - idx]:
+                # the footprints overlap because the other (capped) branch is wide here: pushing
+                # this thin one far out hardly shrinks its share and only makes a long stem
+                continue
             if D[(b, end)] < cap * (1 - 1e-9):
                 r = float(lines[b].r[0] if end == 0 else lines[b].r[-1])
                 D[(b, end)] = min(cap, 1.08 * D[(b, end)] + 0.05 * r)
@@ -939,12 +966,13 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
                     va = pr(a_) - pr(X)
                     foot.append(abs(np.arctan2(v_[0] * va[1] - v_[1] * va[0], v_ @ va)))
             ok = foot[0] + foot[1] <= kappa * sector if kappa > 0 else True
+            overlap = not ok
             if ok and hw[p_i]:
                 W = X + tw[p_i] * np.asarray(md[p_i])
                 qi = [pr(X), pr(secs[0][0]), pr(apex[2 * p_i]), pr(W)]
                 qj = [pr(X), pr(W), pr(apex[2 * p_i + 1]), pr(secs[1][0])]
                 ok = convex(qi) and convex(qj)
-            if not ok and grow(ends, foot):
+            if not ok and grow(ends, foot, overlap):
                 changed = True
         if not changed:
             break
