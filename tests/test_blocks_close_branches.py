@@ -1,0 +1,49 @@
+"""Merged hubs of side branches that leave a curved parent side by side (the SynthAorta arch:
+BCA and LCCA closer than the aorta's diameter): the thin branch's stem is not pushed far out,
+and the hub's linear elements are (nearly) all valid by VTK's scaled Jacobian."""
+from __future__ import annotations
+
+import functools
+import warnings
+
+import numpy as np
+import pytest
+
+from conftest import data_path
+from oracles import vtk_scaled_jacobian
+from vesselhex.blocks import build as B
+from vesselhex.implicit.convolution import ConvolutionSurface
+from vesselhex.mesh.generate import generate_mesh
+from vesselhex.skeleton.readers import read_skeleton
+
+VTK_CORNERS = [0, 1, 3, 2, 4, 5, 7, 6]  # tensor-lexicographic -> VTK hexahedron corners
+
+
+def _hub_invalid(monkeypatch, min_share: float | None) -> int:
+    sk = read_skeleton(data_path("synthaorta", "skeletons", "SkeletonNodes_2.bin"))
+    surface = ConvolutionSurface(sk, level=0.25)
+    if min_share is not None:
+        monkeypatch.setattr(B, "_separate_footprints",
+                            functools.partial(B._separate_footprints, min_share=min_share))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        blocks = B.build_blocks(sk, surface)
+    # the merged hub of BCA + LCCA is the junction of degree 4 (48 blocks)
+    ids, counts = np.unique(blocks.block_branch[blocks.block_branch < 0], return_counts=True)
+    assert 48 in counts.tolist(), f"no merged degree-4 hub: junction block counts {counts.tolist()}"
+    hub = ids[counts.tolist().index(48)]
+    mesh = generate_mesh(blocks, surface, order=1, n_el=4)
+    sel = blocks.block_branch[mesh.cell_block] == hub
+    sj = vtk_scaled_jacobian(mesh.points, mesh.cells[sel][:, VTK_CORNERS])
+    return int((sj <= 0).sum())
+
+
+def test_side_by_side_hub_mostly_valid(monkeypatch):
+    # 250 invalid elements when the LCCA's first section was pushed out because of the aorta's
+    # footprint (6fe7721); 19 now
+    assert _hub_invalid(monkeypatch, None) <= 30
+
+
+def test_pushing_thin_stems_out_folds(monkeypatch):
+    # the oracle can fail: the old rule (min_share=0, push the thin branch regardless) folds more
+    assert _hub_invalid(monkeypatch, 0.0) > 100
