@@ -95,3 +95,19 @@ def test_det_bounds_bracket_sampled_minimum():
     V, D = lagrange_1d(2, np.linspace(0, 1, 21))
     det = _det_cof(_jacobian(X, (V, V, V), (D, D, D)))[0].reshape(X.shape[0], -1).min(axis=1)
     assert np.all(det >= lo3 - 1e-12)
+
+
+def test_quality_report_counts_what_gmsh_calls_folded(gmsh_api, tmp_path, capsys):
+    # a fold between the sample points of a p=2 element: the report's Bezier count is gmsh's
+    from vesselhex import cli
+    from vesselhex.quality import quality_report
+
+    m, _ = wall_node_pushed_in(2, 0.7)
+    q = gmsh_min_det_jac(gmsh_api, m, tmp_path / "m.msh")
+    rep = quality_report(m)
+    assert rep["det_jacobian_bound"]["n_not_positive"] == np.count_nonzero(q <= 0) >= 1
+    assert cli.main(["quality", str(tmp_path / "m.msh")]) == 0
+    out = capsys.readouterr().out
+    assert f"det J bound       {np.count_nonzero(q <= 0)} element(s) not proven valid" in out
+    ok, _ = wall_node_pushed_in(2, 0.0)
+    assert quality_report(ok)["det_jacobian_bound"]["n_not_positive"] == 0

@@ -17,7 +17,7 @@ from vesselhex import __version__
 from vesselhex.errors import VesselhexError
 
 EXIT_USER = 2
-EXIT_INVALID_MESH = 3  # the mesh was written, but some elements have a non-positive Jacobian
+EXIT_INVALID_MESH = 3  # the mesh was written, but some elements have (or are not proven free of) a non-positive Jacobian
 
 
 # ----------------------------------------------------------------------------- output helpers
@@ -78,6 +78,9 @@ def print_summary(con: Console, summary: dict, outputs: list[str]) -> None:
         f"nodes     {summary['nodes']:>12,d}",
         f"scaled Jacobian   {_fmt_quality(sj)}",
         f"minJ/maxJ         {_fmt_quality(summary['jacobian_ratio'])}",
+        *([f"det J bound       {summary['n_not_proven_valid']} curved element(s) not proven valid "
+           "(Bezier lower bound of det J <= 0, gmsh's minDetJac criterion)"]
+          if summary.get("n_not_proven_valid") else []),
         "groups    volume: " + ", ".join(summary["groups"]["volume"])
         + "; boundary: " + ", ".join(summary["groups"]["boundary"]),
         "time      " + "  ".join(f"{k} {v:.2f}s" for k, v in summary["timings_s"].items())
@@ -132,7 +135,7 @@ def cmd_mesh(args, con: Console) -> int:
     summary = report_run(con, args, result, outputs)
     if not args.json:
         _details(con, result)
-    return EXIT_INVALID_MESH if summary["scaled_jacobian"]["n_invalid"] else 0
+    return EXIT_INVALID_MESH if summary["scaled_jacobian"]["n_invalid"] or summary.get("n_not_proven_valid") else 0
 
 
 def report_run(con: Console, args, result, outputs: list[str]) -> dict:
@@ -238,6 +241,9 @@ def cmd_quality(args, con: Console) -> int:
         con.say(f"{rep['file']}: {rep['n_cells']:,d} hexahedra of order {rep['order']}")
         con.say(f"  scaled Jacobian   {_fmt_quality(rep['scaled_jacobian'])}")
         con.say(f"  minJ/maxJ         {_fmt_quality(rep['jacobian_ratio'])}")
+        if "det_jacobian_bound" in rep:
+            con.say(f"  det J bound       {rep['det_jacobian_bound']['n_not_positive']} element(s) not proven valid "
+                    "(Bezier lower bound of det J <= 0, gmsh's minDetJac criterion)")
     if args.histogram:
         con.say(f"wrote {args.histogram}")
     return 0

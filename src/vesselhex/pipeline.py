@@ -56,6 +56,7 @@ class Result:
             "order": int(self.mesh.order),
             "scaled_jacobian": sj,
             "jacobian_ratio": self.report["jacobian_ratio"],
+            "n_not_proven_valid": int(self.report.get("det_jacobian_bound", {}).get("n_not_positive", 0)),
             "groups": {"volume": list(self.mesh.region_names.values()),
                        "boundary": [self.mesh.tag_names[k] for k in sorted(self.mesh.tag_names)]},
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
@@ -196,9 +197,10 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     if bad or unc:
         import warnings
 
-        warnings.warn(f"{max(bad, unc)} element(s) with a non-positive Jacobian remain (min scaled Jacobian "
-                      f"{qmin:.3g}) after trying {len(tried)} block variants", stacklevel=2)
-    return blocks, mesh, {"variant": k, "tried": tried, "untangled": untangled}
+        warnings.warn(f"{bad} element(s) with a non-positive sampled Jacobian and {unc} curved element(s) not "
+                      f"proven valid remain (min scaled Jacobian {qmin:.3g}) after {len(variants)} block "
+                      f"structure(s), {len(tried)} meshed at full resolution, and untangling", stacklevel=2)
+    return blocks, mesh, {"variant": k, "tried": tried, "untangled": untangled, "uncertified": int(unc)}
 
 
 def _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, timer, caps=None,
