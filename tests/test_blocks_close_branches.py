@@ -47,3 +47,36 @@ def test_side_by_side_hub_mostly_valid(monkeypatch):
 def test_pushing_thin_stems_out_folds(monkeypatch):
     # the oracle can fail: the old rule (min_share=0, push the thin branch regardless) folds more
     assert _hub_invalid(monkeypatch, 0.0) > 100
+
+
+def _lsa_junction(monkeypatch, directed: bool):
+    """SynthAorta case 6: at the LSA junction the half-tube between LSA and descending aorta is not
+    convex on the LSA's side. Returns (longest junction block edge / largest junction radius,
+    junction blocks whose centre is outside the surface, the blocks, the surface)."""
+    from vesselhex.blocks.structure import HEX_EDGES
+
+    sk = read_skeleton(data_path("synthaorta", "skeletons", "SkeletonNodes_6.bin"))
+    surface = ConvolutionSurface(sk, level=0.25)
+    monkeypatch.setattr(B, "_separate_footprints",
+                        functools.partial(B._separate_footprints, directed=directed))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        blocks = B.build_blocks(sk, surface)
+    H = blocks.hexes[blocks.block_branch < 0]
+    V = blocks.vertices
+    edge = np.linalg.norm(V[H[:, HEX_EDGES[:, 1]]] - V[H[:, HEX_EDGES[:, 0]]], axis=2).max()
+    outside = int((surface.value(V[H].mean(axis=1)) > 0).sum())
+    return edge / blocks.vertex_scale[H].max(), outside, blocks, surface
+
+
+def test_non_convex_half_tube_pushes_its_own_branch(monkeypatch):
+    # the old rule pushed the wider branch (descending aorta) 4 radii out: 57 mm junction edges
+    # whose midpoints leave the vessel, 15 junction blocks centred outside, and p=2 meshing raised
+    ratio, outside, blocks, surface = _lsa_junction(monkeypatch, True)
+    assert ratio < 2.0 and outside <= 5
+    generate_mesh(blocks, surface, order=2, n_el=1)  # wall edge midpoints project
+
+
+def test_pushing_the_wider_branch_grows_long_half_tubes(monkeypatch):
+    ratio, outside, _, _ = _lsa_junction(monkeypatch, False)
+    assert ratio > 3.0 and outside > 10

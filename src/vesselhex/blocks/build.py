@@ -755,6 +755,34 @@ def _place_sections(pl: Polyline, d0: float | None, d1: float | None, opt: Block
     elif hi > 0.0:
         s_list.append(hi)
         n_list.append(pl.at(np.array([hi]))[2][0])
+    return _untilted(pl, s_list, n_list, d0 is not None, d1 is not None)
+
+
+def _untilted(pl: Polyline, s_list: list, n_list: list, junction0: bool, junction1: bool):
+    """Drop sections that would cut through their neighbour inside the vessel: consecutive
+    section planes (centres c_a, c_b, unit normals n_a, n_b at angle theta) are apart enough when
+    (c_b - c_a) . n >= 1.25 r sin(theta) for both normals (r the larger radius). An interior
+    section goes first; a junction's first section too close to the terminal section is replaced
+    by the terminal section itself (it becomes the junction's first section)."""
+    while len(s_list) >= 2:
+        pos, rad, _ = pl.at(np.asarray(s_list))
+        N = np.asarray(n_list)
+        gap = np.diff(pos, axis=0)
+        sin = np.linalg.norm(np.cross(N[:-1], N[1:]), axis=1)
+        need = 1.25 * np.maximum(rad[:-1], rad[1:]) * sin
+        ok = (np.einsum("ij,ij->i", gap, N[:-1]) >= need) & (np.einsum("ij,ij->i", gap, N[1:]) >= need)
+        if ok.all():
+            break
+        i = int(np.flatnonzero(~ok)[0])
+        fixed = {0: True, len(s_list) - 1: True}
+        drop = i + 1 if (i + 1) not in fixed else (i if i not in fixed else None)
+        if drop is None:
+            if junction0 and not junction1 and len(s_list) == 2:
+                return s_list[1:], n_list[1:]
+            if junction1 and not junction0 and len(s_list) == 2:
+                return s_list[:1], n_list[:1]
+            break
+        del s_list[drop], n_list[drop]
     return s_list, n_list
 
 
@@ -858,7 +886,7 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
 
 
 def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: float = 0.85,
-                         max_iter: int = 80, min_share: float = 0.5):
+                         max_iter: int = 80, min_share: float = 0.5, directed: bool = True):
     """Push first sections out along their branches until every half-tube of every junction can be
     laid out without folding. Seen along the reference line (projection onto the plane normal to d),
     the half-tube between consecutive branches i, j is two quads (M, C_i, A_i, W) and (M, W, A_j, C_j):
@@ -867,7 +895,9 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
     convex, and the half-sections' angular footprints atan(r_i / |C_i - M|) must fit in kappa x sector.
     Where the footprints overlap only because the other branch is wide and cannot move further
     (capped), a branch whose footprint is below min_share x the other's is not pushed: its stem would
-    grow long (the long stems' blocks fold inside) while its share of the sector hardly changes."""
+    grow long (the long stems' blocks fold inside) while its share of the sector hardly changes.
+    directed: where only one quad of a half-tube is not convex, its own branch is pushed (before
+    the other, only if that one cannot move); else (False) the branch of the wider footprint first."""
     def tmax_of(b, end):
         other = paths[b][-1] if end == 0 else paths[b][0]
         return (0.5 if deg[other] >= 3 else 0.9) * lines[b].length
@@ -895,9 +925,11 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
         z = [cross2(q[k], q[(k + 1) % 4], q[(k + 2) % 4]) for k in range(4)]
         return min(z) > 0
 
-    def grow(ends, weight, overlap=False):
+    def grow(ends, weight, overlap=False, which=(True, True)):
         capped = [D[e] >= tmax_of(*e) * (1 - 1e-9) for e in ends]
         for idx in np.argsort(weight)[::-1]:
+            if not which[idx]:
+                continue
             b, end = ends[idx]
             cap = tmax_of(b, end)
             if overlap and capped[1 - idx] and weight[idx] < min_share * weight[1 - idx]:
@@ -967,12 +999,17 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
                     foot.append(abs(np.arctan2(v_[0] * va[1] - v_[1] * va[0], v_ @ va)))
             ok = foot[0] + foot[1] <= kappa * sector if kappa > 0 else True
             overlap = not ok
+            which = (True, True)
             if ok and hw[p_i]:
                 W = X + tw[p_i] * np.asarray(md[p_i])
                 qi = [pr(X), pr(secs[0][0]), pr(apex[2 * p_i]), pr(W)]
                 qj = [pr(X), pr(W), pr(apex[2 * p_i + 1]), pr(secs[1][0])]
-                ok = convex(qi) and convex(qj)
-            if not ok and grow(ends, foot, overlap):
+                concave = (not convex(qi), not convex(qj))
+                ok = not any(concave)
+                which = concave if directed else (True, True)
+            # a non-convex quad is made convex by moving its own branch's section out; pushing the
+            # other (wider) branch first only grows a long half-tube (its wall edges leave the vessel)
+            if not ok and (grow(ends, foot, overlap, which) or (not all(which) and grow(ends, foot, overlap))):
                 changed = True
         if not changed:
             break
