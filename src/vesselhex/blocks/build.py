@@ -55,9 +55,6 @@ class BlockOptions:
                  side branch leaving a through-going parent) are centred off the parent's axis,
                  side_depth x the side branch's radius inside the parent's wall: the junction's
                  footprint along the parent is then set by the side branch (0 disables).
-    side_merged: also centre merged hubs whose extra branches are all thin side branches leaving
-                 to the same side of the parent (side by side) off the parent's axis (experimental:
-                 on the SynthAorta arches it folds more than the on-axis hub).
     inlet:       skeleton point id of the inlet terminal (default: the terminal of largest radius,
                  or the one named "inlet" in the skeleton).
     """
@@ -73,7 +70,6 @@ class BlockOptions:
     carina: float = 1.5
     side: float = 0.0
     side_depth: float = 1.2
-    side_merged: bool = False
     inlet: int | None = None
 
     def check(self) -> None:
@@ -370,8 +366,8 @@ def _offset_side_junctions(P, R, deg, paths, hubs, opt):
 
     At a junction whose two thickest branches (radius >= r_p) continue each other (more than
     120 deg apart) and whose other branches k (radii r_k) are all thinner than opt.side x r_p and
-    leave the parent at more than 60 deg (one side branch, or several side by side in a merged
-    hub), the centre moves from X to X' = X + (r_p - opt.side_depth max r_k) v, v the mean side
+    leave the parent at more than 60 deg (one side branch; merged hubs stay on the parent's axis,
+    off it they folded more on the SynthAorta arches), the centre moves from X to X' = X + (r_p - opt.side_depth max r_k) v, v the mean side
     branch direction made normal to the parent's axis. Seen from X', the parent's half-sections
     facing the side branches are short, so the parent's first sections can stand about one side
     branch radius from the opening instead of one parent radius, and the reference line is a
@@ -385,7 +381,7 @@ def _offset_side_junctions(P, R, deg, paths, hubs, opt):
     frames = [_hub_frame(P, R, paths, hub) for hub in hubs]
     for hub, f in zip(hubs, frames):
         nout = len(hub["out"])
-        if "advanced_from" in hub or (nout > 3 and not opt.side_merged):
+        if "advanced_from" in hub or nout > 3:  # merged hubs off-axis folded more (SynthAorta arches)
             continue
         r_out = np.array([float(R[o]) for o in hub["out"]])
         order = np.argsort(-r_out, kind="stable")
