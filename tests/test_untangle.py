@@ -111,3 +111,36 @@ def test_quality_report_counts_what_gmsh_calls_folded(gmsh_api, tmp_path, capsys
     assert f"det J bound       {np.count_nonzero(q <= 0)} element(s) not proven valid" in out
     ok, _ = wall_node_pushed_in(2, 0.0)
     assert quality_report(ok)["det_jacobian_bound"]["n_not_positive"] == 0
+
+
+def test_linear_untangle_slides_wall_nodes_along_the_surface(gmsh_api, tmp_path):
+    # a wall node moved along the wall past its neighbour folds wall elements: with the wall fixed
+    # nothing can repair them; sliding wall nodes (projected back) can, caps stay put
+    from vesselhex.implicit.convolution import ConvolutionSurface
+    from vesselhex.mesh.untangle import untangle, untangle_linear
+    from vesselhex.pipeline import DEFAULT_LEVEL, mesh_skeleton
+    from vesselhex.skeleton import synthetic as S
+
+    sk = S.straight(radius=1.0, length=6.0)
+    surf = ConvolutionSurface(sk, level=DEFAULT_LEVEL)
+    m = mesh_skeleton(sk, order=1, n_el=3).mesh
+    wall = np.unique(m.bfaces[m.bface_tag == 1])
+    caps = np.unique(m.bfaces[m.bface_tag >= 2])
+    side = np.setdiff1d(wall, caps)
+    z = m.points[side, 2]
+    k = side[np.argmin(np.abs(z - 3.0) + 10 * (np.linalg.norm(m.points[side, :2], axis=1) < 0.99))]
+    x, y, zk = m.points[k]
+    a = np.arctan2(y, x) + 0.45  # about 1.5 element widths round the wall
+    r = np.hypot(x, y)
+    m.points[k] = surf.project(np.array([[r * np.cos(a), r * np.sin(a), zk]]), scale=np.ones(1)).points[0]
+    assert np.count_nonzero(gmsh_min_det_jac(gmsh_api, m, tmp_path / "before.msh") <= 0) >= 1
+    X0 = m.points.copy()
+    fixed = untangle_linear(m)
+    assert fixed["after"] >= 1  # the wall alone is folded
+    m.points[:] = X0
+    rep = untangle(m, surface=surf)
+    q = gmsh_min_det_jac(gmsh_api, m, tmp_path / "after.msh")
+    assert rep["after"] == 0 and np.all(q > 0), q.min()
+    v = np.abs(surf.value(m.points[wall])) / np.linalg.norm(surf.gradient(m.points[wall]), axis=1)
+    assert v.max() <= 1e-6
+    assert np.array_equal(m.points[caps], X0[caps])

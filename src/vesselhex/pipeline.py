@@ -187,7 +187,7 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     if bad or unc:
         saved = mesh.points.copy()
         with timer("untangle"):
-            untangled = untangle(mesh, time_limit=UNTANGLE_SECONDS)
+            untangled = untangle(mesh, time_limit=UNTANGLE_SECONDS, surface=surface)
             bad2, q2 = mesh_validity(mesh)
         unc2 = untangled["after"] if mesh.order > 1 else 0
         if (bad2, unc2, -q2) < (bad, unc, -qmin):

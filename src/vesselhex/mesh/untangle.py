@@ -72,71 +72,126 @@ def _energy(X, H, delta):
     return float(E.sum()), G
 
 
-def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0) -> dict:
+def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
+             surface=None) -> dict:
     """Untangle the folded elements of `mesh` in place (mesh.points): linear meshes through
-    the corner form (untangle_linear), curved ones through their true Jacobian (untangle_curved,
-    bounded by time_limit seconds). Returns the report of the one applied."""
+    the corner form (untangle_linear: first with the wall fixed, then, where folds remain and a
+    surface is given, with wall nodes sliding along it), curved ones through their true Jacobian
+    (untangle_curved, bounded by time_limit seconds). Returns the report of the one applied."""
     if int(mesh.order) == 1:
-        return untangle_linear(mesh, layers, max_iter)
+        rep = untangle_linear(mesh, layers, max_iter)
+        if rep["after"] and surface is not None:
+            slid = untangle_linear(mesh, layers, max_iter, surface=surface)
+            rep = {**slid, "before": rep["before"], "slid": True}
+        return rep
     return untangle_curved(mesh, layers, max_iter, time_limit=time_limit)
 
 
-def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300) -> dict:
-    """Untangle the folded elements of `mesh` in place (mesh.points) through the linear
-    sub-hexahedra of its node lattice (their 8 corner Jacobians). Returns
-    {"before": folded sub-hexes, "after": folded sub-hexes, "moved": free nodes}."""
+def _region(mesh: HexMesh, H_all: np.ndarray, seed: np.ndarray, layers: int,
+            slide: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sub-hexes of the seed grown by layers x order rings (mask), the nodes free to move in
+    them (in no sub-hex outside the region, and on no boundary face or, with `slide`, on wall
+    faces only: not on a cap or its rim), and which of those are wall nodes (mask over free)."""
     p = int(mesh.order)
-    H_all = sub_hexes(mesh.cells, p)
-    X = mesh.points
-    det = _corner_dets(X, H_all)
-    bad = np.any(det <= 0, axis=1)
-    rep = {"before": int(bad.sum()), "after": int(bad.sum()), "moved": 0}
-    if not bad.any():
-        return rep
-    N = X.shape[0]
+    N = mesh.points.shape[0]
     node_in = np.zeros(N, dtype=bool)
-    in_h = bad.copy()
+    in_h = seed.copy()
     for _ in range(layers * p):
         node_in[H_all[in_h].ravel()] = True
         in_h = node_in[H_all].any(axis=1)
     node_in[H_all[in_h].ravel()] = True
     boundary = np.zeros(N, dtype=bool)
     boundary[mesh.bfaces.ravel()] = True
+    fixed = boundary.copy()
+    if slide:
+        fixed[:] = False
+        fixed[mesh.bfaces[mesh.bface_tag != 1].ravel()] = True  # caps and their rims stay
     outside = np.zeros(N, dtype=bool)
     outside[H_all[~in_h].ravel()] = True
-    free = np.flatnonzero(node_in & ~boundary & ~outside)
-    if free.size == 0:
-        return rep
+    free = np.flatnonzero(node_in & ~fixed & ~outside)
+    return in_h, free, boundary[free]
+
+
+def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=None, surface=None,
+                     step: float = 0.5) -> np.ndarray:
+    """Minimise the untangling functional over the free nodes of the region for each delta (a
+    fraction of the region's typical corner determinant); returns the best free-node positions by
+    `better(old_best, new, H)`, starting from the current ones. Free wall nodes (mask on_wall)
+    move in their tangent plane, at most `step` x the median edge per stage, and are projected
+    back onto `surface` after each stage."""
     H = H_all[in_h]
-    # local numbering for speed
     used = np.unique(H)
-    loc = np.full(N, -1, dtype=np.int64)
+    loc = np.full(X.shape[0], -1, dtype=np.int64)
     loc[used] = np.arange(used.size)
     Hl = loc[H]
     Xl = X[used].copy()
     fl = loc[free]
     scale = float(np.median(np.linalg.norm(Xl[Hl[:, 1]] - Xl[Hl[:, 0]], axis=1)))
     Xl /= scale
-    d0 = _corner_dets(Xl, Hl)
-    typical = float(np.median(np.abs(d0)))
-    best = Xl[fl].copy()
-    best_bad = int(np.any(d0 <= 0, axis=1).sum())
-    for delta_f in (0.1, 0.02, 0.003):
+    typical = float(np.median(np.abs(_corner_dets(Xl, Hl))))
+    best, best_state = Xl[fl].copy(), Xl.copy()
+    w = np.zeros(fl.size, dtype=bool) if on_wall is None or surface is None else np.asarray(on_wall)
+    fi, fw = fl[~w], fl[w]
+    for delta_f in deltas:
         delta = delta_f * typical
+        base = Xl[fw].copy()
+        if fw.size:
+            g = np.asarray(surface.gradient(base * scale), dtype=float)
+            g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+            t1 = np.cross(g, np.where(np.abs(g[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
+            t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-300)
+            t2 = np.cross(g, t1)
+
+        def put(z):
+            Xl[fi] = z[: 3 * fi.size].reshape(-1, 3)
+            if fw.size:
+                a = z[3 * fi.size:].reshape(-1, 2)
+                Xl[fw] = base + a[:, :1] * t1 + a[:, 1:] * t2
 
         def f(z):
-            Xl[fl] = z.reshape(-1, 3)
+            put(z)
             E, G = _energy(Xl, Hl, delta)
-            return E, G[fl].ravel()
+            gw = G[fw]
+            return E, np.concatenate([G[fi].ravel(),
+                                      np.stack([(gw * t1).sum(1), (gw * t2).sum(1)], 1).ravel() if fw.size else []])
 
-        res = minimize(f, Xl[fl].ravel(), jac=True, method="L-BFGS-B", options={"maxiter": max_iter})
-        Xl[fl] = res.x.reshape(-1, 3)
-        nb = int(np.any(_corner_dets(Xl, Hl) <= 0, axis=1).sum())
-        if nb <= best_bad:
-            best_bad, best = nb, Xl[fl].copy()
-        if nb == 0:
+        z0 = np.concatenate([Xl[fi].ravel(), np.zeros(2 * fw.size)])
+        bounds = [(None, None)] * (3 * fi.size) + [(-step, step)] * (2 * fw.size)
+        res = minimize(f, z0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter})
+        put(res.x)
+        if fw.size:
+            pr = surface.project(Xl[fw] * scale, scale=np.full(fw.size, 20.0 * scale))
+            ok = np.asarray(pr.converged, dtype=bool)
+            Xl[fw[ok]] = pr.points[ok] / scale
+            Xl[fw[~ok]] = base[~ok]
+        done, improved = better(best_state, Xl, Hl)
+        if improved:
+            best, best_state = Xl[fl].copy(), Xl.copy()
+        if done:
             break
-    X[free] = best * scale
+    return best * scale
+
+
+def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface=None) -> dict:
+    """Untangle the folded elements of `mesh` in place (mesh.points) through the linear
+    sub-hexahedra of its node lattice (their 8 corner Jacobians). With `surface`, wall nodes of
+    the region may slide along it (caps and rims stay). Returns
+    {"before": folded sub-hexes, "after": folded sub-hexes, "moved": free nodes}."""
+    H_all = sub_hexes(mesh.cells, int(mesh.order))
+    X = mesh.points
+    bad = np.any(_corner_dets(X, H_all) <= 0, axis=1)
+    rep = {"before": int(bad.sum()), "after": int(bad.sum()), "moved": 0}
+    if not bad.any():
+        return rep
+    in_h, free, on_wall = _region(mesh, H_all, bad, layers, slide=surface is not None)
+    if free.size == 0:
+        return rep
+
+    def fewer_folds(old, new, Hl):
+        nb = int(np.any(_corner_dets(new, Hl) <= 0, axis=1).sum())
+        return nb == 0, nb <= int(np.any(_corner_dets(old, Hl) <= 0, axis=1).sum())
+
+    X[free] = _optimise_region(X, H_all, in_h, free, (0.1, 0.02, 0.003), max_iter, fewer_folds, on_wall, surface)
     rep["after"] = int(np.any(_corner_dets(X, H_all) <= 0, axis=1).sum())
     rep["moved"] = int(free.size)
     return rep
