@@ -84,7 +84,13 @@ def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: fl
             slid = untangle_linear(mesh, layers, max_iter, surface=surface)
             rep = {**slid, "before": rep["before"], "slid": True}
         return rep
-    return untangle_curved(mesh, layers, max_iter, time_limit=time_limit)
+    first = None
+    if surface is not None:  # folds of the node lattice first, wall nodes sliding (a folded wall)
+        H_all = sub_hexes(mesh.cells, int(mesh.order))
+        if np.any(_corner_dets(mesh.points, H_all) <= 0):
+            first = untangle_linear(mesh, layers, max_iter, surface=surface)
+    rep = untangle_curved(mesh, layers, max_iter, time_limit=time_limit)
+    return {**rep, "lattice": first} if first is not None else rep
 
 
 def _region(mesh: HexMesh, H_all: np.ndarray, seed: np.ndarray, layers: int,
