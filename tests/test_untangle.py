@@ -113,7 +113,8 @@ def test_quality_report_counts_what_gmsh_calls_folded(gmsh_api, tmp_path, capsys
     assert quality_report(ok)["det_jacobian_bound"]["n_not_positive"] == 0
 
 
-def test_linear_untangle_slides_wall_nodes_along_the_surface(gmsh_api, tmp_path):
+@pytest.mark.parametrize("p", [1, 2])
+def test_untangle_slides_wall_nodes_along_the_surface(gmsh_api, tmp_path, p):
     # a wall node moved along the wall past its neighbour folds wall elements: with the wall fixed
     # nothing can repair them; sliding wall nodes (projected back) can, caps stay put
     from vesselhex.implicit.convolution import ConvolutionSurface
@@ -123,7 +124,7 @@ def test_linear_untangle_slides_wall_nodes_along_the_surface(gmsh_api, tmp_path)
 
     sk = S.straight(radius=1.0, length=6.0)
     surf = ConvolutionSurface(sk, level=DEFAULT_LEVEL)
-    m = mesh_skeleton(sk, order=1, n_el=3).mesh
+    m = mesh_skeleton(sk, order=p, n_el=3 if p == 1 else 2).mesh
     wall = np.unique(m.bfaces[m.bface_tag == 1])
     caps = np.unique(m.bfaces[m.bface_tag >= 2])
     side = np.setdiff1d(wall, caps)
@@ -140,7 +141,7 @@ def test_linear_untangle_slides_wall_nodes_along_the_surface(gmsh_api, tmp_path)
     m.points[:] = X0
     rep = untangle(m, surface=surf)
     q = gmsh_min_det_jac(gmsh_api, m, tmp_path / "after.msh")
-    assert rep["after"] == 0 and np.all(q > 0), q.min()
+    assert rep["after"] == 0 and np.all(q > 0), (rep, q.min())
     v = np.abs(surf.value(m.points[wall])) / np.linalg.norm(surf.gradient(m.points[wall]), axis=1)
     assert v.max() <= 1e-6
     assert np.array_equal(m.points[caps], X0[caps])
