@@ -80,3 +80,20 @@ def test_non_convex_half_tube_pushes_its_own_branch(monkeypatch):
 def test_pushing_the_wider_branch_grows_long_half_tubes(monkeypatch):
     ratio, outside, _, _ = _lsa_junction(monkeypatch, False)
     assert ratio > 3.0 and outside > 10
+
+
+def test_sections_that_would_cut_each_other_are_dropped():
+    # a polyline bent by 90 deg: a section just past the bend, tilted by 45 deg against the one at
+    # the bend, would cut it inside the vessel (radius 1); sections far enough apart stay
+    from vesselhex.blocks.build import Polyline, _untilted
+
+    pl = Polyline(np.array([[0.0, 0, 0], [0, 0, 4], [4, 0, 4]]), np.ones(3))
+    n_bend = np.array([1.0, 0, 1]) / np.sqrt(2)
+    x = np.array([1.0, 0, 0])
+    s, n = _untilted(pl, [0.0, 4.0, 4.3, 8.0], [np.array([0, 0, 1.0]), n_bend, x, x], False, False)
+    assert s == [0.0, 4.0, 8.0]
+    s, n = _untilted(pl, [0.0, 2.0, 4.0, 6.0, 8.0], [np.array([0, 0, 1.0])] * 2 + [n_bend, x, x], False, False)
+    assert s == [0.0, 2.0, 4.0, 6.0, 8.0]
+    # a junction's first section (start) too close to the terminal section: the terminal one serves
+    s, n = _untilted(pl, [4.0, 4.3], [n_bend, x], True, False)
+    assert s == [4.3]
