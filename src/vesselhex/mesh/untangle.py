@@ -77,19 +77,22 @@ def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: fl
     """Untangle the folded elements of `mesh` in place (mesh.points): linear meshes through
     the corner form (untangle_linear: first with the wall fixed, then, where folds remain and a
     surface is given, with wall nodes sliding along it), curved ones through their true Jacobian
-    (untangle_curved, bounded by time_limit seconds). Returns the report of the one applied."""
+    (untangle_curved); all of it within about time_limit seconds. Returns the report of the one
+    applied."""
+    t0 = time.perf_counter()
+    left = lambda: max(0.0, time_limit - (time.perf_counter() - t0))  # noqa: E731
     if int(mesh.order) == 1:
-        rep = untangle_linear(mesh, layers, max_iter)
+        rep = untangle_linear(mesh, layers, max_iter, time_limit=0.5 * time_limit)
         if rep["after"] and surface is not None:
-            slid = untangle_linear(mesh, layers, max_iter, surface=surface)
+            slid = untangle_linear(mesh, layers, max_iter, surface=surface, time_limit=left())
             rep = {**slid, "before": rep["before"], "slid": True}
         return rep
     first = None
     if surface is not None:  # folds of the node lattice first, wall nodes sliding (a folded wall)
         H_all = sub_hexes(mesh.cells, int(mesh.order))
         if np.any(_corner_dets(mesh.points, H_all) <= 0):
-            first = untangle_linear(mesh, layers, max_iter, surface=surface)
-    rep = untangle_curved(mesh, layers, max_iter, time_limit=time_limit)
+            first = untangle_linear(mesh, layers, max_iter, surface=surface, time_limit=0.5 * time_limit)
+    rep = untangle_curved(mesh, layers, max_iter, time_limit=left())
     return {**rep, "lattice": first} if first is not None else rep
 
 
@@ -119,12 +122,19 @@ def _region(mesh: HexMesh, H_all: np.ndarray, seed: np.ndarray, layers: int,
 
 
 def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=None, surface=None,
-                     step: float = 0.5) -> np.ndarray:
+                     step: float = 0.5, time_limit: float = np.inf) -> np.ndarray:
     """Minimise the untangling functional over the free nodes of the region for each delta (a
     fraction of the region's typical corner determinant); returns the best free-node positions by
     `better(old_best, new, H)`, starting from the current ones. Free wall nodes (mask on_wall)
     move in their tangent plane, at most `step` x the median edge per stage, and are projected
-    back onto `surface` after each stage."""
+    back onto `surface` after each stage. Stops after `time_limit` seconds (the best state so
+    far is returned)."""
+    deadline = time.perf_counter() + time_limit
+
+    def stop(_xk):
+        if time.perf_counter() > deadline:
+            raise StopIteration
+
     H = H_all[in_h]
     used = np.unique(H)
     loc = np.full(X.shape[0], -1, dtype=np.int64)
@@ -163,7 +173,8 @@ def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=Non
 
         z0 = np.concatenate([Xl[fi].ravel(), np.zeros(2 * fw.size)])
         bounds = [(None, None)] * (3 * fi.size) + [(-step, step)] * (2 * fw.size)
-        res = minimize(f, z0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter})
+        res = minimize(f, z0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter},
+                       callback=stop)
         put(res.x)
         if fw.size:
             pr = surface.project(Xl[fw] * scale, scale=np.full(fw.size, 20.0 * scale))
@@ -173,12 +184,13 @@ def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=Non
         done, improved = better(best_state, Xl, Hl)
         if improved:
             best, best_state = Xl[fl].copy(), Xl.copy()
-        if done:
+        if done or time.perf_counter() > deadline:
             break
     return best * scale
 
 
-def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface=None) -> dict:
+def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface=None,
+                    time_limit: float = np.inf) -> dict:
     """Untangle the folded elements of `mesh` in place (mesh.points) through the linear
     sub-hexahedra of its node lattice (their 8 corner Jacobians). With `surface`, wall nodes of
     the region may slide along it (caps and rims stay). Returns
@@ -197,7 +209,8 @@ def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface
         nb = int(np.any(_corner_dets(new, Hl) <= 0, axis=1).sum())
         return nb == 0, nb <= int(np.any(_corner_dets(old, Hl) <= 0, axis=1).sum())
 
-    X[free] = _optimise_region(X, H_all, in_h, free, (0.1, 0.02, 0.003), max_iter, fewer_folds, on_wall, surface)
+    X[free] = _optimise_region(X, H_all, in_h, free, (0.1, 0.02, 0.003), max_iter, fewer_folds, on_wall, surface,
+                               time_limit=time_limit)
     rep["after"] = int(np.any(_corner_dets(X, H_all) <= 0, axis=1).sum())
     rep["moved"] = int(free.size)
     return rep
