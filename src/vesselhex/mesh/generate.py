@@ -40,7 +40,7 @@ ProgressFn = Callable[[str, float], None]
 # extension of the wall displacement (see _extend_wall_displacement).
 RELAX_RATIO = 0.1
 RELAX_LAYERS = 1
-RELAX_RTOL, RELAX_MAXITER = 1e-6, 2000  # conjugate gradients on the extension (Jacobi preconditioned)
+RELAX_RTOL, RELAX_MAXITER = 1e-3, 2000  # conjugate gradients on the extension (Jacobi preconditioned); node placement needs no more than 1e-3
 CHUNK_NODES = 2_000_000  # block nodes per chunk (bounds the float temporaries to ~100 MB)
 PHASES = ("topology", "edges", "faces", "projection", "interiors", "connectivity")
 
