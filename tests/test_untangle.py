@@ -145,3 +145,21 @@ def test_untangle_slides_wall_nodes_along_the_surface(gmsh_api, tmp_path, p):
     v = np.abs(surf.value(m.points[wall])) / np.linalg.norm(surf.gradient(m.points[wall]), axis=1)
     assert v.max() <= 1e-6
     assert np.array_equal(m.points[caps], X0[caps])
+
+
+def test_linear_hex_positive_at_its_corners_can_fold_inside(gmsh_api, tmp_path):
+    # a trilinear hex with 8 positive corner Jacobians and det J < 0 inside: the report's
+    # Bezier count catches it, as gmsh's minDetJac does, where corner sampling does not
+    from vesselhex.mesh.hexmesh import HexMesh
+    from vesselhex.quality import quality_report, scaled_jacobian
+
+    X = np.array([[-0.421, -0.031, -0.301], [0.91, -0.053, 0.27], [-0.286, 0.83, 0.458], [0.877, 0.858, 0.365],
+                  [0.098, 0.017, 1.075], [0.418, 0.184, 1.573], [0.238, 0.277, 1.106], [0.571, 0.877, 1.038]])
+    cells = np.arange(8)[None]  # tensor order: i fastest, then j, then k
+    faces = np.array([[0, 1, 2, 3], [4, 5, 6, 7], [0, 1, 4, 5], [2, 3, 6, 7], [0, 2, 4, 6], [1, 3, 5, 7]])
+    m = HexMesh(points=X, cells=cells, order=1, cell_block=np.zeros(1, np.int32), bfaces=faces,
+                bface_tag=np.ones(6, np.int32), tag_names={1: "wall"})
+    assert scaled_jacobian(m).min() > 0  # the 8 corners say valid
+    q = gmsh_min_det_jac(gmsh_api, m, tmp_path / "h.msh")
+    assert q[0] <= 0  # gmsh says folded
+    assert quality_report(m)["det_jacobian_bound"]["n_not_positive"] == 1

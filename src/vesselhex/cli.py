@@ -78,7 +78,7 @@ def print_summary(con: Console, summary: dict, outputs: list[str]) -> None:
         f"nodes     {summary['nodes']:>12,d}",
         f"scaled Jacobian   {_fmt_quality(sj)}",
         f"minJ/maxJ         {_fmt_quality(summary['jacobian_ratio'])}",
-        *([f"det J bound       {summary['n_not_proven_valid']} curved element(s) not proven valid "
+        *([f"det J bound       {summary['n_not_proven_valid']} element(s) not proven valid "
            "(Bezier lower bound of det J <= 0, gmsh's minDetJac criterion)"]
           if summary.get("n_not_proven_valid") else []),
         "groups    volume: " + ", ".join(summary["groups"]["volume"])

@@ -183,13 +183,13 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     # curved elements: sampling misses folds between the samples; the Bezier certificate (the
     # criterion of gmsh's minDetJac) does not
     with timer("quality"):
-        unc = int(np.count_nonzero(curved_validity(mesh) <= 0)) if mesh.order > 1 else 0
+        unc = int(np.count_nonzero(curved_validity(mesh) <= 0))
     if bad or unc:
         saved = mesh.points.copy()
         with timer("untangle"):
             untangled = untangle(mesh, time_limit=UNTANGLE_SECONDS, surface=surface)
             bad2, q2 = mesh_validity(mesh)
-        unc2 = untangled["after"] if mesh.order > 1 else 0
+        unc2 = untangled["after"] if mesh.order > 1 else int(np.count_nonzero(curved_validity(mesh) <= 0))
         if (bad2, unc2, -q2) < (bad, unc, -qmin):
             bad, unc, qmin = bad2, unc2, q2
         else:
@@ -197,7 +197,7 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     if bad or unc:
         import warnings
 
-        warnings.warn(f"{bad} element(s) with a non-positive sampled Jacobian and {unc} curved element(s) not "
+        warnings.warn(f"{bad} element(s) with a non-positive sampled Jacobian and {unc} element(s) not "
                       f"proven valid remain (min scaled Jacobian {qmin:.3g}) after {len(variants)} block "
                       f"structure(s), {len(tried)} meshed at full resolution, and untangling", stacklevel=2)
     return blocks, mesh, {"variant": k, "tried": tried, "untangled": untangled, "uncertified": int(unc)}

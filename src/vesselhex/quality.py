@@ -258,18 +258,16 @@ def histogram(values: np.ndarray, edges: np.ndarray | None = None
 
 def quality_report(mesh: HexMesh, samples: str = "nodes") -> dict:
     """Summaries of the scaled Jacobian and the Jacobian ratio, plus the histogram of the
-    scaled Jacobian (JSON-ready). Curved meshes also get "det_jacobian_bound": how many elements
-    the Bezier lower bound of det J does not prove positive (gmsh's minDetJac criterion; sampled
-    values can miss a fold between samples)."""
+    scaled Jacobian (JSON-ready), and "det_jacobian_bound": how many elements the Bezier lower
+    bound of det J does not prove positive (gmsh's minDetJac criterion; sampled values, even the
+    8 corners of a linear hex, can miss a fold between samples)."""
     sj_min, dmin, dmax = jacobian_extremes(mesh, samples)
     sj = scaled_jacobian(mesh, samples) if mesh.order == 1 else sj_min
     edges, counts = histogram(sj)
-    extra = {}
-    if mesh.order > 1:
-        from vesselhex.mesh.untangle import curved_validity
+    from vesselhex.mesh.untangle import curved_validity
 
-        bound = curved_validity(mesh)
-        extra["det_jacobian_bound"] = {"n_not_positive": int(np.count_nonzero(~(bound > 0)))}
+    bound = curved_validity(mesh)  # trilinear det J too can dip below 0 between positive corners
+    extra = {"det_jacobian_bound": {"n_not_positive": int(np.count_nonzero(~(bound > 0)))}}
     return {**extra, 
         "n_cells": mesh.n_cells,
         "order": int(mesh.order),
