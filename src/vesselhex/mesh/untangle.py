@@ -90,10 +90,18 @@ def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: fl
     first = None
     if surface is not None:  # folds of the node lattice first, wall nodes sliding (a folded wall)
         H_all = sub_hexes(mesh.cells, int(mesh.order))
-        if np.any(_corner_dets(mesh.points, H_all) <= 0):
+        if _folded(mesh.points, H_all).any():
             first = untangle_linear(mesh, layers, max_iter, surface=surface, time_limit=0.5 * time_limit)
     rep = untangle_curved(mesh, layers, max_iter, time_limit=left())
     return {**rep, "lattice": first} if first is not None else rep
+
+
+def _folded(X: np.ndarray, H: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
+    """(m,) sub-hexes with a non-positive corner determinant, in chunks (bounded memory)."""
+    out = np.empty(len(H), dtype=bool)
+    for c in range(0, len(H), chunk):
+        out[c:c + chunk] = np.any(_corner_dets(X, H[c:c + chunk]) <= 0, axis=1)
+    return out
 
 
 def _region(mesh: HexMesh, H_all: np.ndarray, seed: np.ndarray, layers: int,
@@ -197,7 +205,7 @@ def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface
     {"before": folded sub-hexes, "after": folded sub-hexes, "moved": free nodes}."""
     H_all = sub_hexes(mesh.cells, int(mesh.order))
     X = mesh.points
-    bad = np.any(_corner_dets(X, H_all) <= 0, axis=1)
+    bad = _folded(X, H_all)
     rep = {"before": int(bad.sum()), "after": int(bad.sum()), "moved": 0}
     if not bad.any():
         return rep
@@ -211,7 +219,7 @@ def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface
 
     X[free] = _optimise_region(X, H_all, in_h, free, (0.1, 0.02, 0.003), max_iter, fewer_folds, on_wall, surface,
                                time_limit=time_limit)
-    rep["after"] = int(np.any(_corner_dets(X, H_all) <= 0, axis=1).sum())
+    rep["after"] = int(_folded(X, H_all).sum())
     rep["moved"] = int(free.size)
     return rep
 
