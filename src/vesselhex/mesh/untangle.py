@@ -227,22 +227,12 @@ def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface
 # ---------------------------------------------------------------- curved elements: Jacobians
 def lagrange_1d(p: int, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Equispaced 1-D Lagrange basis of order p on [0, 1] at points t (q,): (values (q, p+1),
-    derivatives (q, p+1))."""
+    derivatives (q, p+1)); quality.lagrange_matrices mapped from [-1, 1]."""
+    from vesselhex.quality import lagrange_matrices
+
     t = np.asarray(t, dtype=np.float64).ravel()
-    nodes = np.linspace(0.0, 1.0, p + 1)
-    V = np.ones((t.size, p + 1))
-    dV = np.zeros((t.size, p + 1))
-    for b in range(p + 1):  # product rule, p + 1 <= 10 factors
-        others = [c for c in range(p + 1) if c != b]
-        for c in others:
-            V[:, b] *= (t - nodes[c]) / (nodes[b] - nodes[c])
-        for c in others:
-            term = np.full(t.size, 1.0 / (nodes[b] - nodes[c]))
-            for d in others:
-                if d != c:
-                    term *= (t - nodes[d]) / (nodes[b] - nodes[d])
-            dV[:, b] += term
-    return V, dV
+    V, dV = lagrange_matrices(p, 2.0 * t - 1.0)
+    return V, 2.0 * dV
 
 
 def _tensor(Xe: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -433,15 +423,17 @@ def _element_neighbourhood(cells: np.ndarray, seed: np.ndarray, layers: int, n_n
     return in_el
 
 
-def curved_validity(mesh: HexMesh, candidates: float = 0.3, depth: int = 3) -> np.ndarray:
+def curved_validity(mesh: HexMesh, candidates: float = 0.3, depth: int = 3,
+                    ratio: np.ndarray | None = None) -> np.ndarray:
     """(ne,) lower bound of det J per element on [0, 1]^3 (Bezier bounds, adaptive), computed only
-    for the candidate cells whose nodal Jacobian ratio is below `candidates`; +inf elsewhere.
-    bound <= 0 marks an element that is (or could not be proven not to be) folded."""
+    for the candidate cells whose nodal Jacobian ratio (`ratio`, computed if not given) is below
+    `candidates`; +inf elsewhere. bound <= 0 marks an element that is (or could not be proven not
+    to be) folded."""
     from vesselhex.quality import jacobian_ratio
 
     p = int(mesh.order)
     out = np.full(mesh.n_cells, np.inf)
-    cand = np.flatnonzero(jacobian_ratio(mesh) < candidates)
+    cand = np.flatnonzero((jacobian_ratio(mesh) if ratio is None else ratio) < candidates)
     for s in range(0, cand.size, 4096):
         c = cand[s:s + 4096]
         out[c] = det_bounds(element_nodes(mesh.points, mesh.cells[c], p), p, depth)[0]
