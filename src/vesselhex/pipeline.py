@@ -207,7 +207,7 @@ def _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, time
                    triangles=None) -> Result:
     blocks, mesh, info = build_and_mesh(skeleton, surface, order, n_el, block_options, progress, timer)
     with timer("quality"):
-        report = quality_report(mesh)
+        report = quality_report(mesh, n_not_proven=info["uncertified"])
     report["block_variant"] = info
     return Result(skeleton=skeleton, surface=surface, blocks=blocks, mesh=mesh, report=report,
                   timings=timer.t, caps=caps or [], triangles=triangles)

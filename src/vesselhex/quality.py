@@ -256,24 +256,28 @@ def histogram(values: np.ndarray, edges: np.ndarray | None = None
     return e.copy(), counts
 
 
-def quality_report(mesh: HexMesh, samples: str = "nodes") -> dict:
+def quality_report(mesh: HexMesh, samples: str = "nodes", n_not_proven: int | None = None) -> dict:
     """Summaries of the scaled Jacobian and the Jacobian ratio, plus the histogram of the
     scaled Jacobian (JSON-ready), and "det_jacobian_bound": how many elements the Bezier lower
     bound of det J does not prove positive (gmsh's minDetJac criterion; sampled values, even the
-    8 corners of a linear hex, can miss a fold between samples)."""
-    sj_min, dmin, dmax = jacobian_extremes(mesh, samples)
-    sj = scaled_jacobian(mesh, samples) if mesh.order == 1 else sj_min
-    edges, counts = histogram(sj)
+    8 corners of a linear hex, can miss a fold between samples). n_not_proven: that count when
+    the caller already has it (the pipeline's validity check), else it is computed here."""
     from vesselhex.mesh.untangle import curved_validity
 
-    bound = curved_validity(mesh)  # trilinear det J too can dip below 0 between positive corners
-    extra = {"det_jacobian_bound": {"n_not_positive": int(np.count_nonzero(~(bound > 0)))}}
-    return {**extra, 
+    sj_min, dmin, dmax = jacobian_extremes(mesh, samples)
+    sj = scaled_jacobian(mesh, samples) if mesh.order == 1 else sj_min
+    ratio = _ratio(dmin, dmax)
+    edges, counts = histogram(sj)
+    if n_not_proven is None:  # trilinear det J too can dip below 0 between positive corners
+        bound = curved_validity(mesh, ratio=ratio if samples == "nodes" else None)
+        n_not_proven = int(np.count_nonzero(~(bound > 0)))
+    return {
         "n_cells": mesh.n_cells,
         "order": int(mesh.order),
         "samples": samples,
         "scaled_jacobian": summarize(sj),
-        "jacobian_ratio": summarize(_ratio(dmin, dmax)),
+        "jacobian_ratio": summarize(ratio),
+        "det_jacobian_bound": {"n_not_positive": int(n_not_proven)},
         "min_det_jacobian": float(dmin.min()) if dmin.size else float("nan"),
         "histogram": {"edges": edges.tolist(), "counts": counts.tolist()},
     }

@@ -108,7 +108,7 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
 
     blocks, mesh, info = build_and_mesh(sk, sdf, order, n_el, opt, progress, timer, terminal_planes=planes or None)
     with timer("quality"):
-        report = quality_report(mesh)
+        report = quality_report(mesh, n_not_proven=info["uncertified"])
     report["block_variant"] = info
     return Result(skeleton=sk, surface=sdf, blocks=blocks, mesh=mesh, report=report, timings=timer.t,
                   caps=ps.caps, triangles=(ps.V, ps.F))
