@@ -104,6 +104,11 @@ class Polyline:
         return pos, rad, self.dir[j]
 
 
+def _arclength(pts: np.ndarray) -> np.ndarray:
+    """(k,) arc length at each vertex of the polyline pts (k, 3), from 0."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+
+
 def branch_paths(sk: Skeleton) -> list[np.ndarray]:
     """Chains of point ids between key points (terminals and junctions), each starting at a key point."""
     deg = sk.degree()
@@ -254,7 +259,7 @@ def _hubs(sk: Skeleton, paths: list[np.ndarray], opt):
                 # first point of the branch outside the cluster
                 pre_len = prefixes[end]
                 seq = path if end == 0 else path[::-1]
-                s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P[seq], axis=0), axis=1))])
+                s = _arclength(P[seq])
                 idx = int(np.searchsorted(s, pre_len + 1e-12 * (1 + pre_len)))
                 hub["out"].append(int(seq[min(idx, len(seq) - 1)]))
                 hub["branch_end"][k] = (nb, end)
@@ -276,7 +281,7 @@ def _hub_frame(P: np.ndarray, R: np.ndarray, paths: list, hub: dict) -> dict:
     for slot, (b, end) in hub["branch_end"].items():
         seq = paths[b] if end == 0 else paths[b][::-1]
         pts = P[seq]
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        s = _arclength(pts)
         first = float(np.linalg.norm(P[hub["out"][slot]] - X))
         target = max(hub["prefix"].get(slot, 0.0) + 2.5 * float(R[hub["out"][slot]]), first)
         target = min(target, s[-1])
@@ -303,8 +308,7 @@ def _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt):
     wide angle. The other branches run through X to X' (no section before they reach X)."""
     if opt.sharp <= 0:
         return P, R, deg
-    newP, newR = [P], [R]
-    n = len(P)
+    n0 = len(P)
     for hub in hubs:
         if any(v > 0 for v in hub["prefix"].values()):
             continue  # a merged hub: its narrow sectors are branches leaving side by side, not a crotch
@@ -330,10 +334,9 @@ def _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt):
         if shift < 0.2 * r_d:
             continue
         Xn = X + shift * bis
-        idx = n
-        n += 1
-        newP.append(Xn[None])
-        newR.append(np.array([R[hub["point"]]]))
+        idx = len(P)
+        P = np.concatenate([P, Xn[None]])  # at once: the next hub's frame may use this point
+        R = np.concatenate([R, [R[hub["point"]]]])
         old = hub["point"]
         for slot, (b, end) in hub["branch_end"].items():
             path = paths[b]
@@ -349,16 +352,9 @@ def _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt):
             paths[b] = path
         hub["point"] = idx
         hub["advanced_from"] = int(old)
-    if n == len(P):
+    if len(P) == n0:
         return P, R, deg
-    P = np.concatenate(newP)
-    R = np.concatenate(newR)
-    deg2 = np.concatenate([deg, np.zeros(n - len(deg), dtype=deg.dtype)])
-    for hub in hubs:
-        deg2[hub["point"]] = max(deg2[hub["point"]], len(hub["out"]))
-        if "advanced_from" in hub:
-            deg2[hub["advanced_from"]] = 2
-    return P, R, deg2
+    return P, R, _moved_degrees(deg, len(P), hubs)
 
 
 def _offset_side_junctions(P, R, deg, paths, hubs, opt):
@@ -416,7 +412,7 @@ def _offset_side_junctions(P, R, deg, paths, hubs, opt):
             if slot in side:
                 seq = path if end == 0 else path[::-1]
                 pre = hub["prefix"].get(slot, 0.0)
-                s_ = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P[seq], axis=0), axis=1))])
+                s_ = _arclength(P[seq])
                 j0 = int(np.searchsorted(s_, pre * (1 + 1e-9) + 1e-12))
                 rest = seq[max(j0, 1):]
                 rk = float(R[hub["out"][slot]])
@@ -434,12 +430,18 @@ def _offset_side_junctions(P, R, deg, paths, hubs, opt):
         hub["side_slots"] = side
     if len(P) == n0:
         return P, R, deg
-    deg2 = np.concatenate([deg, np.zeros(len(P) - len(deg), dtype=deg.dtype)])
+    return P, R, _moved_degrees(deg, len(P), hubs)
+
+
+def _moved_degrees(deg: np.ndarray, n_points: int, hubs: list) -> np.ndarray:
+    """Degrees after junction centres moved to new points: a hub's new centre has the hub's
+    degree, the point it moved from becomes an ordinary branch point."""
+    deg2 = np.concatenate([deg, np.zeros(n_points - len(deg), dtype=deg.dtype)])
     for hub in hubs:
         deg2[hub["point"]] = max(deg2[hub["point"]], len(hub["out"]))
         if "advanced_from" in hub:
             deg2[hub["advanced_from"]] = 2
-    return P, R, deg2
+    return deg2
 
 
 def _branch_radii(R: np.ndarray, path: np.ndarray, deg: np.ndarray) -> np.ndarray:
@@ -519,7 +521,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
             if pre <= 0:
                 continue
             pts = P[paths[b]] if end == 0 else P[paths[b]][::-1]
-            s_ = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            s_ = _arclength(pts)
             k = int(np.searchsorted(s_, pre * (1 + 1e-9)))
             if k < len(s_):
                 r = radii[b] if end == 0 else radii[b][::-1]
