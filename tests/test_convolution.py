@@ -262,10 +262,10 @@ def test_cells_give_same_field_as_all_segments():
     allseg = np.arange(ns, dtype=np.int64)
     for s in range(ns):
         conv._field_kernel(x, np.full(len(x), s), np.full(len(x), s + 1), allseg, cs._a, cs._e, cs._L,
-                           cs._lam0, cs._dlam, cs._lmax, cs._const, conv._GL_X, conv._GL_W, False, out, g)
+                           cs._lam0, cs._dlam, cs._lmax, cs._const, cs._fade, conv._GL_X, conv._GL_W, False, out, g)
         ref += out
     np.testing.assert_allclose(F, ref, rtol=1e-13, atol=1e-15)
-    assert (F > 0).sum() > 100
+    assert (F > 0).sum() > 50
 
 
 def parallel_tubes(n_tubes: int, R=1.0, length=6.0, gap=20.0) -> Skeleton:
@@ -310,3 +310,25 @@ def test_user_errors():
         ConvolutionSurface(_skel([[0, 0, 0], [1, 0, 0]], [1.0, 1.0], np.zeros((0, 2), int)))
     with pytest.raises(OptionError):
         ConvolutionSurface(sk).value(np.zeros((4, 2)))
+
+
+def test_terminal_extension_does_not_bulge_a_neighbour_past_its_plane():
+    # tube A ends at z = 0; tube B runs on beside it (walls 0.3 apart). Past A's terminal plane
+    # there is no vessel A, so B must keep its radius there; inside A (z <= 0) A keeps its own.
+    R, gap = 1.0, 0.3
+    xa, xb = 0.0, 2 * R + gap
+    sk = _skel([[xa, 0, -12], [xa, 0, 0], [xb, 0, -12], [xb, 0, 12]], [R] * 4, [[0, 1], [2, 3]])
+    cs = ConvolutionSurface(sk, 0.25)
+    towards_a = np.array([[-1.0, 0, 0]])
+    for z in (1.0, 1.5, 3.0):  # beyond A's real end blob (lam = 1.49 R) but within its extension
+        t, hit = ray_to_surface(cs, np.array([[xb, 0, z]]), towards_a, 3 * R)
+        assert hit.all()
+        np.testing.assert_allclose(t, R, rtol=2e-3, err_msg=f"B bulged towards A's extension at z={z}")
+    # A keeps its radius in its terminal plane, also on the side away from B
+    t, hit = ray_to_surface(cs, np.array([[xa, 0, -1e-9]]), np.array([[-1.0, 0, 0]]), 3 * R)
+    np.testing.assert_allclose(t, R, rtol=1e-3)
+    # the faded field stays C1: finite differences of the field match the gradient across the fade
+    x = np.column_stack([np.full(7, xa + 0.7), np.zeros(7), np.linspace(-0.2, 0.7, 7)])
+    h = 1e-6
+    fd = (cs.field(x + [0, 0, h]) - cs.field(x - [0, 0, h])) / (2 * h)
+    np.testing.assert_allclose(cs.field_gradient(x)[:, 2], fd, rtol=1e-5, atol=1e-8)

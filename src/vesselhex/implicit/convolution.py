@@ -30,6 +30,11 @@ _Z_POLE = 4.0  # split so that each piece's (mid -> pole) distance is >= _Z_POLE
 _N_MIN, _N_MAX = 5, 20
 _GL_C = 0.5 * (math.log(1e16) + 6.0 * math.log(16.0))
 _EXTEND = 2.0  # virtual terminal extension length, in units of the terminal's lam
+# An extension's field fades out (C2 smoothstep) over this distance past its terminal plane, in
+# terminal radii: inside the vessel (up to the plane, where the mesh is cut) the radius is kept, but
+# a neighbouring vessel that runs on past the plane (two carotids side by side, one ending earlier)
+# is not bulged towards a vessel that is not there.
+_FADE = 0.5
 
 
 def _gl_table() -> tuple[np.ndarray, np.ndarray]:
@@ -189,7 +194,7 @@ def _segment_contrib(x0, x1, x2, s, a, e, L, lam0, dlam, lmax, const, glx, glw, 
 
 
 @nb.njit(parallel=True, cache=True)
-def _field_kernel(px, starts, ends, cell_segs, a, e, L, lam0, dlam, lmax, const, glx, glw,
+def _field_kernel(px, starts, ends, cell_segs, a, e, L, lam0, dlam, lmax, const, fade, glx, glw,
                   want_grad, out_f, out_g):
     n = px.shape[0]
     for i in nb.prange(n):
@@ -198,8 +203,25 @@ def _field_kernel(px, starts, ends, cell_segs, a, e, L, lam0, dlam, lmax, const,
         g1 = 0.0
         g2 = 0.0
         for k in range(starts[i], ends[i]):
-            f_, a0, a1, a2 = _segment_contrib(px[i, 0], px[i, 1], px[i, 2], cell_segs[k], a, e, L,
+            s = cell_segs[k]
+            w = 1.0
+            dw = 0.0
+            if fade[s] > 0.0:  # a terminal extension: faded out past its terminal plane
+                sp = ((px[i, 0] - a[s, 0]) * e[s, 0] + (px[i, 1] - a[s, 1]) * e[s, 1]
+                      + (px[i, 2] - a[s, 2]) * e[s, 2])
+                if sp >= fade[s]:
+                    continue
+                if sp > 0.0:
+                    t = sp / fade[s]
+                    w = 1.0 - t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
+                    dw = -30.0 * t * t * (1.0 - t) * (1.0 - t) / fade[s]
+            f_, a0, a1, a2 = _segment_contrib(px[i, 0], px[i, 1], px[i, 2], s, a, e, L,
                                               lam0, dlam, lmax, const, glx, glw, want_grad)
+            if w < 1.0:
+                a0 = w * a0 + f_ * dw * e[s, 0]
+                a1 = w * a1 + f_ * dw * e[s, 1]
+                a2 = w * a2 + f_ * dw * e[s, 2]
+                f_ = w * f_
             F += f_
             g0 += a0
             g1 += a1
@@ -346,8 +368,9 @@ class ConvolutionSurface:
     skeleton: the centreline graph (radii at its points set the local vessel radius).
     level: the iso-value c of the field, 0 < c < 2.
     extend_terminals: continue each terminal segment virtually past its terminal point (straight,
-        the terminal's radius, length 2 lam) so that the surface keeps the vessel's radius up to and
-        past the terminal plane (the mesh is cut there later).
+        the terminal's radius, length 2 lam) so that the surface keeps the vessel's radius up to the
+        terminal plane (the mesh is cut there); the extension's field fades out within half a
+        radius past the plane, so it does not reach vessels beside the one that ends.
     junction_radius: "branch" (default): a segment that meets a bifurcation point starts there with
         the smaller of the two radii of its ends, so a daughter branch keeps its own radius up to the
         junction instead of flaring into a cone of the parent's radius; "point": use the point's radius.
@@ -382,11 +405,15 @@ class ConvolutionSurface:
                 u = (p - q) / np.linalg.norm(p - q, axis=1, keepdims=True)
                 rp = R[E[m, col]]
                 ends.append((p, p + (_EXTEND * self.kappa * rp)[:, None] * u, rp))
+            fade = np.concatenate([np.zeros(E.shape[0])] + [_FADE * t[2] for t in ends])
             a = np.concatenate([a] + [t[0] for t in ends])
             b = np.concatenate([b] + [t[1] for t in ends])
             R0 = np.concatenate([R0] + [t[2] for t in ends])
             R1 = np.concatenate([R1] + [t[2] for t in ends])
+        else:
+            fade = np.zeros(E.shape[0])
         self.n_real = E.shape[0]
+        self._fade = fade
         d = b - a
         L = np.linalg.norm(d, axis=1)
         self._a = np.ascontiguousarray(a)
@@ -414,7 +441,8 @@ class ConvolutionSurface:
             gc = np.empty((c1 - c0, 3)) if want_grad else np.empty((0, 3))
             fc = np.empty(c1 - c0)
             _field_kernel(xc, st, en, self._grid.segs, self._a, self._e, self._L, self._lam0,
-                          self._dlam, self._lmax, self._const, _GL_X, _GL_W, want_grad, fc, gc)
+                          self._dlam, self._lmax, self._const, self._fade, _GL_X, _GL_W, want_grad,
+                          fc, gc)
             F[c0:c1] = fc
             if want_grad:
                 G[c0:c1] = gc
