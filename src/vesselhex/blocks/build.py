@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vesselhex.blocks import sidebranch as SB
 from vesselhex.blocks import template as T
 from vesselhex.blocks.checks import corner_jacobians, tag_faces
 from vesselhex.blocks.frames import (any_perpendicular, reduce_quarter, rotate_about, rotation_minimising,
@@ -55,6 +56,10 @@ class BlockOptions:
                  side branch leaving a through-going parent) are centred off the parent's axis,
                  side_depth x the side branch's radius inside the parent's wall: the junction's
                  footprint along the parent is then set by the side branch (0 disables).
+    attach:      bifurcations whose two thickest branches continue each other and whose third is
+                 thinner than attach x their radius are built as a side branch on a parent meshed
+                 straight through (blocks/sidebranch.py: pillowed opening and a flaring layer);
+                 0 disables.
     inlet:       skeleton point id of the inlet terminal (default: the terminal of largest radius,
                  or the one named "inlet" in the skeleton).
     """
@@ -70,6 +75,7 @@ class BlockOptions:
     carina: float = 1.5
     side: float = 0.0
     side_depth: float = 1.2
+    attach: float = 0.0
     inlet: int | None = None
 
     def check(self) -> None:
@@ -511,7 +517,10 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     opt.check()
     sk = skeleton
     paths = branch_paths(sk)
-    P, R, deg, paths, hubs = _hubs(sk, paths, opt)
+    plan = SB.plan_attachments(sk, paths, surface, opt) if opt.attach > 0 else None
+    if plan is not None:
+        paths = plan.paths
+    P, R, deg, paths, hubs = _hubs(SB._DegreeView(sk, plan.degree) if plan else sk, paths, opt)
     P, R, deg = _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt)
     P, R, deg = _offset_side_junctions(P, R, deg, paths, hubs, opt)
     radii = [_branch_radii(R, p, deg) for p in paths]
@@ -526,6 +535,13 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
             if k < len(s_):
                 r = radii[b] if end == 0 else radii[b][::-1]
                 r[:k] = r[k]
+    atts = SB.locate(plan, P, paths) if plan is not None else []
+    for a in atts:  # a side branch keeps its own radius up to the junction
+        r = radii[a.side[0]]
+        if a.side[1] == 0:
+            r[0] = r[1]
+        else:
+            r[-1] = r[-2]
     lines = [Polyline(P[p], r) for p, r in zip(paths, radii)]
     for hub in hubs:  # a merged cluster's branches start inside it: no section before they leave it
         for slot, (b, end) in hub["branch_end"].items():
@@ -539,6 +555,11 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
 
     # --- clearance: distance from each junction to its branches' first sections
     clear = _junction_clearances(surface, lines, paths, jinfo, deg, opt)
+    for a in atts:
+        clear[a.side] = a.t_flare
+    chain_atts: dict[int, list] = {}
+    for a in atts:
+        chain_atts.setdefault(a.chain, []).append(a)
     shared = _shared_positions(surface, lines, clear, opt)
 
     # --- sections along every branch
@@ -549,8 +570,14 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
         d0 = clear.get((b, 0))
         d1 = clear.get((b, 1))
         s_list, n_list = _place_sections(pl, d0, d1, opt, shared.get(b))
+        local = {}
+        if b in chain_atts:
+            s_list, n_list, local = SB.insert_sections(pl, path, P, s_list, n_list, chain_atts[b], opt)
         pos, rad, _ = pl.at(np.asarray(s_list))
         base = len(sec_pos)
+        for a in chain_atts.get(b, ()):
+            a.local = local[a.X]
+            a.secs = base + np.asarray(local[a.X])
         sec_pos.extend(pos)
         sec_rad.extend(rad)
         sec_nrm.extend(n_list)
@@ -582,21 +609,58 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
             required[(b, end)] = e / np.linalg.norm(e)
 
     # --- frames along branches
+    for a in atts:  # the side branch's first section: e1 along the parent's axis
+        n = sec_nrm[end_section[a.side]]
+        lo, hi = sec_pos[a.secs[0]], sec_pos[a.secs[2]]
+        e = (hi - lo) - ((hi - lo) @ n) * n
+        required[a.side] = e / np.linalg.norm(e)
     sec_e1 = np.zeros((ns, 3))
     for b, (ids, s) in enumerate(branch_secs):
-        sec_e1[ids] = _branch_frames(sec_pos[ids], sec_nrm[ids], s, required.get((b, 0)), required.get((b, 1)))
+        if b in chain_atts:
+            fixed = {}
+            for a in chain_atts[b]:
+                n = sec_nrm[a.secs[1]]
+                e = a.u - (a.u @ n) * n
+                fixed[a.local[1]] = e / np.linalg.norm(e)
+            sec_e1[ids] = SB.chain_frames(sec_pos[ids], sec_nrm[ids], s, required.get((b, 0)),
+                                          required.get((b, 1)), fixed, _branch_frames)
+        else:
+            sec_e1[ids] = _branch_frames(sec_pos[ids], sec_nrm[ids], s, required.get((b, 0)), required.get((b, 1)))
     sec_e2 = np.cross(sec_nrm, sec_e1)
 
     # --- section vertices
-    walls = _wall_points(surface, sec_pos, _plane_dirs(sec_e1, sec_e2, T.WALL_ANGLES), sec_rad, sec_nrm, on_cap)
+    dirs = _plane_dirs(sec_e1, sec_e2, T.WALL_ANGLES)
+    for a in atts:  # node k of the mid section looks into the opening: a dummy ray, set below
+        a.m_k = SB.opening_node(dirs[a.secs[1]], a.u)
+        a.dir_k = dirs[a.secs[1], a.m_k].copy()
+        dirs[a.secs[1], a.m_k] = dirs[a.secs[1], (a.m_k + 4) % 8]
+    walls = _wall_points(surface, sec_pos, dirs, sec_rad, sec_nrm, on_cap)
     sec_v = np.empty((ns, T.N_SECTION, 3))
     sec_v[:, 9:] = walls
     sec_v[:, T.inner_id(0, 0)] = sec_pos
+    for a in atts:  # on the parent's virtual wall
+        sm = a.secs[1]
+        sec_v[sm, 9 + a.m_k] = sec_pos[sm] + SB.virtual_radius(sec_v[sm], sec_pos[sm], a.m_k) * a.dir_k
     for k in range(9):
         if k == T.inner_id(0, 0):
             continue
         wid, f = int(T.INNER_RAY[k, 0]), T.INNER_RAY[k, 1]
         sec_v[:, k] = sec_pos + f * (sec_v[:, wid] - sec_pos)
+    if atts:  # the opening's rim nodes k-1, k+1 at +-alpha from k on the three sections
+        ss, dd, rr = [], [], []
+        for a in atts:
+            for sec in a.secs:
+                ang = T.WALL_ANGLES[a.m_k] + np.array([-a.alpha, a.alpha])
+                dd.append(_plane_dirs(sec_e1[sec][None], sec_e2[sec][None], ang)[0])
+                ss.append(sec)
+        ss = np.asarray(ss)
+        rim = _wall_points(surface, sec_pos[ss], np.asarray(dd), sec_rad[ss], sec_nrm[ss])
+        q = 0
+        for a in atts:
+            for sec in a.secs:
+                sec_v[sec, 9 + (a.m_k - 1) % 8] = rim[q, 0]
+                sec_v[sec, 9 + (a.m_k + 1) % 8] = rim[q, 1]
+                q += 1
     vertices = [sec_v.reshape(-1, 3)]
     scale = [np.repeat(sec_rad, T.N_SECTION)]
     sec_vid = np.arange(ns * T.N_SECTION).reshape(ns, T.N_SECTION)
@@ -604,9 +668,12 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
 
     # --- branch blocks
     hexes, hbranch = [], []
+    offset, n_h = {}, 0
     for b, (ids, _) in enumerate(branch_secs):
         if len(ids) < 2:
             continue
+        offset[b] = n_h
+        n_h += 12 * (len(ids) - 1)
         a, c = sec_vid[ids[:-1]], sec_vid[ids[1:]]
         h = np.concatenate([a[:, T.SECTION_QUADS], c[:, T.SECTION_QUADS]], axis=2).reshape(-1, 8)
         hexes.append(h)
@@ -622,9 +689,28 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
         hexes.append(jh)
         hbranch.append(np.full(len(jh), -(jn + 1)))
 
+    # --- side-branch attachments: pillowed opening + flare (replacing 4 of the chain's ring blocks)
+    removed = []
+    for i, a in enumerate(atts):
+        b, end = a.side
+        out_n = sec_nrm[end_section[a.side]] * (1.0 if end == 0 else -1.0)
+        av, ah, centre = SB.attachment_blocks(a, sec_v, sec_vid, sec_pos, sec_e1, sec_e2,
+                                              end_section[a.side], out_n, nv)
+        vertices[0][sec_vid[a.secs[1], 9 + a.m_k]] = centre
+        vertices.append(av)
+        scale.append(np.full(len(av), float(a.r_p)))
+        nv += len(av)
+        hexes.append(ah)
+        hbranch.append(np.full(len(ah), -(len(jinfo) + 1 + i)))
+        removed.append(SB.removed_rows(a, a.local, offset[a.chain]))
+
     V = np.concatenate(vertices)
     H = np.concatenate(hexes).astype(np.int64)
     hb = np.concatenate(hbranch).astype(np.int32)
+    if removed:
+        keep = np.ones(len(H), dtype=bool)
+        keep[np.concatenate(removed)] = False
+        H, hb = H[keep], hb[keep]
     H = _orient(V, H)
 
     # --- caps
