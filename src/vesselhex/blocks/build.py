@@ -589,6 +589,13 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     sec_pos = np.asarray(sec_pos)
     sec_nrm = np.asarray(sec_nrm)
     sec_rad = np.asarray(sec_rad)
+    for a in atts:  # an inclined side branch's first section leans towards the parent's wall
+        b, end = a.side
+        ids = branch_secs[b][0]
+        nb_sec = ids[1] if end == 0 else ids[-2] if len(ids) > 1 else None
+        sid = end_section[a.side]
+        sec_nrm[sid] = SB.tilted_normal(sec_nrm[sid], sec_nrm[a.secs[1]], a.u, sec_pos[sid], sec_rad[sid],
+                                        None if nb_sec is None else (sec_pos[nb_sec], sec_nrm[nb_sec]))
     on_cap = np.zeros((len(sec_pos), 3))  # inward unit normal of sections lying on a cap, else 0
     for (b, end), sid in end_section.items():
         pt = int(paths[b][0] if end == 0 else paths[b][-1])
@@ -647,20 +654,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
         wid, f = int(T.INNER_RAY[k, 0]), T.INNER_RAY[k, 1]
         sec_v[:, k] = sec_pos + f * (sec_v[:, wid] - sec_pos)
     if atts:  # the opening's rim nodes k-1, k+1 at +-alpha from k on the three sections
-        ss, dd, rr = [], [], []
-        for a in atts:
-            for sec in a.secs:
-                ang = T.WALL_ANGLES[a.m_k] + np.array([-a.alpha, a.alpha])
-                dd.append(_plane_dirs(sec_e1[sec][None], sec_e2[sec][None], ang)[0])
-                ss.append(sec)
-        ss = np.asarray(ss)
-        rim = _wall_points(surface, sec_pos[ss], np.asarray(dd), sec_rad[ss], sec_nrm[ss])
-        q = 0
-        for a in atts:
-            for sec in a.secs:
-                sec_v[sec, 9 + (a.m_k - 1) % 8] = rim[q, 0]
-                sec_v[sec, 9 + (a.m_k + 1) % 8] = rim[q, 1]
-                q += 1
+        SB.set_rims(surface, atts, sec_v, sec_pos, sec_e1, sec_e2, sec_rad, sec_nrm)
     vertices = [sec_v.reshape(-1, 3)]
     scale = [np.repeat(sec_rad, T.N_SECTION)]
     sec_vid = np.arange(ns * T.N_SECTION).reshape(ns, T.N_SECTION)
@@ -694,7 +688,7 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     for i, a in enumerate(atts):
         b, end = a.side
         out_n = sec_nrm[end_section[a.side]] * (1.0 if end == 0 else -1.0)
-        av, ah, centre = SB.attachment_blocks(a, sec_v, sec_vid, sec_pos, sec_e1, sec_e2,
+        av, ah, centre = SB.attachment_blocks(surface, a, sec_v, sec_vid, sec_pos, sec_e1, sec_e2,
                                               end_section[a.side], out_n, nv)
         vertices[0][sec_vid[a.secs[1], 9 + a.m_k]] = centre
         vertices.append(av)

@@ -31,12 +31,17 @@ from vesselhex.blocks.frames import any_perpendicular
 
 PARENT_ANGLE = 120.0   # deg, smallest angle between the two parent branches
 SIDE_ANGLE = 25.0      # deg, smallest angle between the side branch and the parent's axis
+ONWARD_ANGLE = 0.0     # deg, smallest angle between the side branch and either parent branch continued
+                       # through the junction (a branch running on from one parent is a Y, not a T)
 RIM_FACTOR = 1.3       # rim half-width around the parent: asin(RIM_FACTOR r_b / r_p)
-RIM_ANGLES = (30.0, 60.0)  # deg, clamp of that half-angle (below 30 the ring quads beside it turn concave)
+RIM_ANGLES = (12.0, 60.0)  # deg, clamp of that half-angle
 FLARE_GAP = 0.3        # side branch section's lowest point this far (x r_b) outside the parent's tube
-SHRINK = 0.6           # (a, b) extent of the shrunken region, fraction of the patch's
-LIFT = 0.35            # bottom pillow thickness, fraction of the parent's ring thickness
+SHRINK = 0.7           # (a, b) extent of the shrunken region, fraction of the patch's
+LIFT = 0.5             # bottom pillow thickness, fraction of the parent's ring thickness
 N_RAYS = 16            # rays of the clean-section test
+FLARE_LAYERS = 2       # block layers of the flare
+TILT = 0.5             # the first section leans by this fraction of the branch's inclination
+DISK_SLOPE = 40.0      # deg, the disk's ring quads dip below the parent's wall at the rim by this angle
 
 
 @dataclass
@@ -157,6 +162,8 @@ def _candidates(sk, paths, opt) -> dict:
         axis = u[par[1]] - u[par[0]]
         axis /= np.linalg.norm(axis)
         if abs(float(u[k] @ axis)) > np.cos(np.radians(SIDE_ANGLE)):
+            continue
+        if max(float(-u[k] @ u[q]) for q in par) > np.cos(np.radians(ONWARD_ANGLE)):
             continue
         out[int(X)] = (slots[par[0]], slots[par[1]], slots[k])
     return out
@@ -404,6 +411,32 @@ def insert_sections(pl, path, P, s_list, n_list, atts, opt):
     return list(S), list(N), idx
 
 
+def tilted_normal(n: np.ndarray, t: np.ndarray, u: np.ndarray, c: np.ndarray, r: float, nxt=None) -> np.ndarray:
+    """The side branch's first-section normal n (3,) turned towards the parent's outward normal by
+    TILT x (90 deg - the branch's angle to the parent's axis t): the flare's wedge on the acute side
+    (the carina of an inclined branch) opens up. Less where the next section (centre, normal) would
+    then cut it (the 1.25 r sin rule of _untilted)."""
+    t = t / np.linalg.norm(t)
+    n_out = n if n @ u > 0 else -n
+    theta = np.arccos(min(1.0, abs(float(n_out @ t))))
+    tau = TILT * (0.5 * np.pi - theta)
+    w = u - (u @ t) * t
+    w = w - (w @ n_out) * n_out
+    if tau <= 0 or np.linalg.norm(w) < 1e-9:
+        return n
+    w /= np.linalg.norm(w)
+    for f in (1.0, 0.5, 0.0):
+        m = np.cos(f * tau) * n_out + np.sin(f * tau) * w
+        if nxt is None:
+            break
+        cn, nn = nxt
+        sin = np.linalg.norm(np.cross(m, nn))
+        gap = cn - c
+        if abs(gap @ m) >= 1.25 * r * sin and abs(gap @ nn) >= 1.25 * r * sin:
+            break
+    return m if n @ u > 0 else -m
+
+
 def chain_frames(pos, nrm, s, a0, a1, fixed: dict, branch_frames) -> np.ndarray:
     """Reference directions e1 (k, 3) of a chain's sections with required axes at its ends (a0, a1,
     None where free) and at interior sections fixed {index: axis} (each met modulo 90 deg)."""
@@ -437,10 +470,38 @@ def virtual_radius(sec_v: np.ndarray, centre: np.ndarray, m_k: int) -> float:
     return float(np.median(np.linalg.norm(sec_v[[9 + m for m in others]] - centre, axis=1)))
 
 
+def set_rims(surface, atts, sec_v, sec_pos, sec_e1, sec_e2, sec_rad, sec_nrm) -> None:
+    """Cast the rim nodes k-1, k+1 of each attachment's three sections at +-alpha from node k (on
+    the wall, in place in sec_v (ns, 17, 3)); their inner corner nodes follow to angle
+    (alpha + 45 deg) / 2, at the template's fraction of the new wall distance (the ring quads on
+    both sides stay convex for alpha down to ~12 deg)."""
+    from vesselhex.blocks.build import _plane_dirs, _wall_points
+
+    ss, dd, gg = [], [], []
+    for a in atts:
+        for sec in a.secs:
+            base = T.WALL_ANGLES[a.m_k]
+            ang = base + np.array([-a.alpha, a.alpha])
+            gam = base + 0.5 * (np.array([-a.alpha, a.alpha]) + np.array([-np.pi / 4, np.pi / 4]))
+            dd.append(_plane_dirs(sec_e1[sec][None], sec_e2[sec][None], ang)[0])
+            gg.append(_plane_dirs(sec_e1[sec][None], sec_e2[sec][None], gam)[0])
+            ss.append(sec)
+    ss = np.asarray(ss)
+    rim = _wall_points(surface, sec_pos[ss], np.asarray(dd), sec_rad[ss], sec_nrm[ss])
+    q = 0
+    for a in atts:
+        for sec in a.secs:
+            for j, mm in enumerate(((a.m_k - 1) % 8, (a.m_k + 1) % 8)):
+                sec_v[sec, 9 + mm] = rim[q, j]
+                dist = np.linalg.norm(rim[q, j] - sec_pos[sec])
+                sec_v[sec, T.inner_id(*T.WALL_GRID[mm])] = sec_pos[sec] + T.F_CORNER * dist * gg[q][j]
+            q += 1
+
+
 # ----------------------------------------------------------------------------- blocks
-def attachment_blocks(a: Attachment, sec_v: np.ndarray, sec_vid: np.ndarray, sec_pos: np.ndarray,
+def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.ndarray, sec_pos: np.ndarray,
                       sec_e1: np.ndarray, sec_e2: np.ndarray, side_sec: int, side_out: np.ndarray, v0: int):
-    """New vertices (17, 3) and hexes (28, 8) of one attachment: 4 shrunken + 12 pillow blocks
+    """New vertices (17 + 17 (FLARE_LAYERS - 1), 3) and hexes (16 + 12 FLARE_LAYERS, 8) of one attachment: 4 shrunken + 12 pillow blocks
     replacing the parent's 2 x 2 ring blocks under the opening, and the 12-block flare joining
     their O-grid top to the side branch's first section (side_sec, outward normal side_out).
     Vertex ids >= v0 are the new vertices; node k of the mid section is reused (moved) as the
@@ -471,12 +532,19 @@ def attachment_blocks(a: Attachment, sec_v: np.ndarray, sec_vid: np.ndarray, sec
             w[i] = lam
         return w
 
+    # the disk sinks below the virtual wall so that the flare's ring blocks meet the wall at the rim
+    # at DISK_SLOPE (the wall is smooth there: a disk on it would give them a flat angle at the rim)
+    h_a = 0.5 * (np.linalg.norm(top[2, 1] - top[1, 1]) + np.linalg.norm(top[0, 1] - top[1, 1]))
+    h_b = 0.5 * (np.linalg.norm(top[1, 2] - top[1, 1]) + np.linalg.norm(top[1, 0] - top[1, 1]))
+    depth = np.tan(np.radians(DISK_SLOPE)) * (1.0 - lam) * min(h_a, h_b)
     S_pos = np.empty((3, 3, 2, 3))
     for ia in range(3):
         for ib in range(3):
             W = np.outer(w1(ia), w1(ib))
             tb = np.einsum("ij,ijk->k", W, top)
             bb = np.einsum("ij,ijk->k", W, bot)
+            inward = bb - tb
+            tb = tb + min(depth, 0.5 * np.linalg.norm(inward)) * inward / np.linalg.norm(inward)
             S_pos[ia, ib, 0] = bb + LIFT * (tb - bb)
             S_pos[ia, ib, 1] = tb
     S = np.empty((3, 3, 2), dtype=np.int64)
@@ -538,7 +606,37 @@ def attachment_blocks(a: Attachment, sec_v: np.ndarray, sec_vid: np.ndarray, sec
             sec_nodes[T.inner_id(gx, gy)] = sec_vid[side_sec, T.inner_id(int(g[0]), int(g[1]))]
             if gx or gy:
                 sec_nodes[T.wall_id(gx, gy)] = sec_vid[side_sec, T.wall_id(int(g[0]), int(g[1]))]
-    flare = np.concatenate([disk[T.SECTION_QUADS], sec_nodes[T.SECTION_QUADS]], axis=1)
+    # the flare: FLARE_LAYERS layers; the intermediate rings interpolate the disk and the section,
+    # their wall nodes cast onto the wall from the ring's centre (they follow the fillet)
+    from vesselhex.blocks.build import _rays
+
+    pos_of = {}
+    for ia in range(3):
+        for ib in range(3):
+            pos_of[int(O[ia, ib, 1])] = allv[O[ia, ib, 1]]
+            for ic in range(2):
+                pos_of[int(S[ia, ib, ic])] = S_pos[ia, ib, ic]
+    D_pos = np.array([pos_of[int(i)] for i in disk])
+    B_pos = allv[sec_nodes]
+    rings = [disk]
+    for f in np.arange(1, FLARE_LAYERS) / FLARE_LAYERS:
+        X = (1 - f) * D_pos + f * B_pos
+        c = X[T.inner_id(0, 0)]
+        d = X[9:] - c
+        L = np.linalg.norm(d, axis=1)
+        t, hit = _rays(surface, np.repeat(c[None], 8, axis=0), d / L[:, None], 2.0 * L)
+        X[9:] = np.where(hit[:, None], c + t[:, None] * d / L[:, None], X[9:])
+        for k in range(9):  # inner nodes along their wall node's ray, as in the template
+            if k != T.inner_id(0, 0):
+                wid, fr = int(T.INNER_RAY[k, 0]), T.INNER_RAY[k, 1]
+                X[k] = c + fr * (X[wid] - c)
+        ids = np.arange(nxt, nxt + T.N_SECTION)
+        nxt += T.N_SECTION
+        new_v.extend(X)
+        rings.append(ids)
+    rings.append(sec_nodes)
+    flare = np.concatenate([np.concatenate([r0[T.SECTION_QUADS], r1[T.SECTION_QUADS]], axis=1)
+                            for r0, r1 in zip(rings[:-1], rings[1:])])
     H = np.concatenate([np.array(H, dtype=np.int64), flare])
     return np.array(new_v), H, S_pos[1, 1, 1]
 
