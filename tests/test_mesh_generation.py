@@ -357,3 +357,48 @@ def test_gmsh_agrees_valid_elements_and_volume():
         gmsh.finalize()
     assert vol_gmsh == pytest.approx(volume(mesh), rel=1e-10)
     assert vol_gmsh == pytest.approx(np.pi * R * R * L, rel=2e-3)
+
+
+# ---------------------------------------------------------------- displacement extension solver
+def test_harmonic_extension_matches_a_direct_solve(monkeypatch):
+    """The lattice Laplace solve of the displacement extension (two blocks sharing a face, the
+    shared face's nodes listed by both) equals scipy's direct solve of the same graph Laplacian
+    with weights 1 / |edge|^2, each edge counted once."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    import vesselhex.mesh.generate as G
+
+    monkeypatch.setattr(G, "RELAX_RTOL", 1e-12)
+    rng = np.random.default_rng(3)
+    n = 6
+    grid = np.stack(np.meshgrid(np.arange(2 * n - 1), np.arange(n), np.arange(n), indexing="ij"), -1)
+    X = (grid + 0.2 * rng.standard_normal(grid.shape)).reshape(-1, 3).astype(float)
+    gid = np.arange(X.shape[0]).reshape(2 * n - 1, n, n)
+    lat = np.stack([gid[: n], gid[n - 1:]])  # (2, n, n, n), the face i = n-1 in both
+    boundary = np.zeros(gid.shape, dtype=bool)
+    boundary[[0, -1]] = boundary[:, [0, -1]] = boundary[:, :, [0, -1]] = True
+    free = np.flatnonzero(~boundary.ravel())
+    fix = np.flatnonzero(boundary.ravel())
+    order = np.concatenate([free, fix])  # free nodes first, as the solver expects
+    loc = np.empty(X.shape[0], dtype=np.int64)
+    loc[order] = np.arange(order.size)
+    Xl = X[order]
+    d = np.zeros_like(Xl)
+    d[free.size:] = np.sin(Xl[free.size:]) + Xl[free.size:, ::-1] ** 2 * 0.01
+    out = d.copy()
+    G._harmonic(loc[lat], Xl, free.size, out, 5000)
+    # reference: every grid edge once
+    e = []
+    for ax in range(3):
+        a = np.moveaxis(gid, ax, 0)
+        e.append(np.stack([a[:-1].ravel(), a[1:].ravel()], 1))
+    e = loc[np.concatenate(e)]
+    w = 1.0 / np.sum((Xl[e[:, 0]] - Xl[e[:, 1]]) ** 2, axis=1)
+    k = Xl.shape[0]
+    W = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(k, k)).tocsr()
+    Lap = sp.diags(np.asarray(W.sum(1)).ravel()) - W
+    nf = free.size
+    ref = spsolve(Lap[:nf, :nf].tocsc(), -(Lap[:nf, nf:] @ d[nf:]))
+    assert np.allclose(out[:nf], ref, atol=1e-9 * np.abs(ref).max())
+    assert np.array_equal(out[nf:], d[nf:])  # fixed nodes untouched

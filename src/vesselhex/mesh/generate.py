@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import cg
+from numba import njit, prange
 
 from vesselhex.blocks.structure import FACE_INTERIOR, BlockStructure
 from vesselhex.implicit.projection import directional_project, ray_to_surface
@@ -41,6 +41,8 @@ ProgressFn = Callable[[str, float], None]
 RELAX_RATIO = 0.1
 RELAX_LAYERS = 1
 RELAX_RTOL, RELAX_MAXITER = 1e-3, 2000  # conjugate gradients on the extension (Jacobi preconditioned); node placement needs no more than 1e-3
+RELAX_FINE_ITER = RELAX_MAXITER  # p > 1: CG iterations on the full lattice after the corner-lattice solve (0: its
+# interpolation only: SynthAorta case 1, p=3 n_el=12 mesh stage 11 s -> 6 s, but p=3 n_el=6 folds 156 elements, not 142)
 CHUNK_NODES = 2_000_000  # block nodes per chunk (bounds the float temporaries to ~100 MB)
 PHASES = ("topology", "edges", "faces", "projection", "interiors", "connectivity")
 
@@ -145,7 +147,7 @@ def generate_mesh(
     _interiors(topo, ids, tpar, points, report)
     cells, cell_block, bfaces, bface_tag = _connectivity(topo, ids, blocks, order, n_el, report)
     if n > 2 and np.any(topo.face_wall):
-        straight = lambda: _straight_points(topo, lay, verts, tpar, ids)  # noqa: E731
+        straight = lambda bsel: _straight_points(topo, lay, verts, tpar, ids, bsel)  # noqa: E731
         _extend_wall_displacement(topo, ids, cells, bfaces, points, straight, order, n_el)
     return HexMesh(
         points=points,
@@ -239,20 +241,25 @@ def _face_edges(topo: Topology, epts: np.ndarray, tpar: np.ndarray, fs: np.ndarr
     return ex, et
 
 
-def _faces(topo, lay, epts, tpar, points, report) -> None:
-    """Face interior nodes by the Coons patch (canonical frame, I fastest in the node range)."""
+def _faces(topo, lay, epts, tpar, points, report, fsel: np.ndarray | None = None) -> None:
+    """Face interior nodes by the Coons patch (canonical frame, I fastest in the node range), for
+    every face or only the faces fsel."""
     report("faces", 0.0)
     n = lay.n_edge
     m = n - 2
-    nf = topo.n_faces
+    nf = topo.n_faces if fsel is None else fsel.size
     chunk = max(1, CHUNK_NODES // (n * n))
     for f0 in range(0, nf, chunk):
-        fs = np.arange(f0, min(nf, f0 + chunk))
+        fs = np.arange(f0, min(nf, f0 + chunk)) if fsel is None else fsel[f0: f0 + chunk]
         ex, et = _face_edges(topo, epts, tpar, fs)
         r, s = quad_parameters(et[:, 0], et[:, 2], et[:, 3], et[:, 1])
         fx = quad_coons(ex, r, s)  # (nfc, n, n, 3) [f, I, J]
-        start = lay.face_base + f0 * m * m
-        points[start: start + fs.size * m * m] = fx[:, 1:-1, 1:-1].transpose(0, 2, 1, 3).reshape(-1, 3)
+        fx = fx[:, 1:-1, 1:-1].transpose(0, 2, 1, 3).reshape(-1, 3)
+        if fsel is None:
+            start = lay.face_base + f0 * m * m
+            points[start: start + fs.size * m * m] = fx
+        else:
+            points[(lay.face_base + fs[:, None] * m * m + np.arange(m * m)[None, :]).ravel()] = fx
         report("faces", min(1.0, (f0 + fs.size) / nf))
     report("faces", 1.0)
 
@@ -317,16 +324,18 @@ def _block_axis_params(topo: Topology, tpar: np.ndarray, sel: np.ndarray) -> lis
     return out
 
 
-def _interiors(topo, ids_all, tpar, points, report) -> None:
-    """Block interior nodes by hex transfinite interpolation, chunked over blocks."""
+def _interiors(topo, ids_all, tpar, points, report, bsel: np.ndarray | None = None) -> None:
+    """Block interior nodes by hex transfinite interpolation, chunked over blocks (every block, or
+    only the blocks bsel; ids_all holds every block's node ids)."""
     n = ids_all.shape[1]
     m = n - 2
-    nb = topo.n_blocks
+    blocks = np.arange(topo.n_blocks) if bsel is None else np.asarray(bsel)
+    nb = blocks.size
     lay = topo.layout(n)
     if m > 0:
         chunk = max(1, CHUNK_NODES // n**3)
         for b0 in range(0, nb, chunk):
-            sel = np.arange(b0, min(nb, b0 + chunk))
+            sel = blocks[b0: b0 + chunk]
             ids = ids_all[sel]
             faces = []
             for f in range(6):
@@ -335,30 +344,29 @@ def _interiors(topo, ids_all, tpar, points, report) -> None:
                 faces.append(points[ids[tuple(idx)]])
             r, s, t = _block_axis_params(topo, tpar, sel)
             x = hex_interior_kji(faces, r, s, t)  # (3, nbc, k, j, i)
-            start = lay.block_base + b0 * m**3
-            points[start: start + sel.size * m**3].T[...] = x.reshape(3, -1)
+            if bsel is None:
+                start = lay.block_base + b0 * m**3
+                points[start: start + sel.size * m**3].T[...] = x.reshape(3, -1)
+            else:
+                rows = (lay.block_base + sel[:, None] * m**3 + np.arange(m**3)[None, :]).ravel()
+                points[rows] = x.reshape(3, -1).T
             report("interiors", min(1.0, (b0 + sel.size) / nb))
     report("interiors", 1.0)
 
 
-def _straight_points(topo, lay, verts, tpar, ids) -> np.ndarray:
-    """(N, 3) node positions of the uncurved mesh: straight edges, Coons faces, TFI interiors."""
+def _straight_points(topo, lay, verts, tpar, ids, bsel: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) node positions of the uncurved mesh: straight edges, Coons faces, TFI interiors; with
+    bsel, only the nodes of those blocks are filled (the rest of the array is left unset, and the
+    pages never touched cost no memory)."""
     out = np.empty((lay.n_nodes, 3))
     out[: topo.n_used_vertices] = verts[topo.vertex_ids]
     epts = edge_linear(verts[topo.edges[:, 0]], verts[topo.edges[:, 1]], tpar)
     out[lay.edge_base: lay.face_base] = epts[:, 1:-1].reshape(-1, 3)
     quiet = lambda phase, fraction: None  # noqa: E731
-    _faces(topo, lay, epts, tpar, out, quiet)
-    _interiors(topo, ids, tpar, out, quiet)
+    fsel = None if bsel is None else np.unique(topo.block_faces[bsel])
+    _faces(topo, lay, epts, tpar, out, quiet, fsel)
+    _interiors(topo, ids, tpar, out, quiet, bsel)
     return out
-
-
-def _grid_pairs(p: int) -> np.ndarray:
-    """(k, 2) local node columns of grid neighbours inside one tensor cell (i fastest)."""
-    idx = np.arange((p + 1) ** 3).reshape(p + 1, p + 1, p + 1)  # [k, j, i]
-    return np.concatenate([np.stack([idx[:, :, :-1].ravel(), idx[:, :, 1:].ravel()], 1),
-                           np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1),
-                           np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1)])
 
 
 def _extend_wall_displacement(topo, ids, cells, bfaces, points, straight, p, n_el) -> int:
@@ -369,15 +377,21 @@ def _extend_wall_displacement(topo, ids, cells, bfaces, points, straight, p, n_e
     displaced wall then comes as close to the opposite block face as the block is thick and the
     elements fold, at any order and refinement. Here the displacement d = x - x_straight is
     instead extended into the blocks around such places harmonically in physical space
-    (graph Laplacian with weights 1 / |edge|^2 of the straight mesh), so it decays over the length
-    of the wall's bump rather than over the block's thickness. Wall and cap nodes, and nodes
-    shared with blocks outside the region, keep their positions; the mesh boundary, hence the
-    volume, is unchanged. Returns the number of moved nodes.
+    (graph Laplacian of the node lattice with weights 1 / |edge|^2 of the straight mesh), so it
+    decays over the length of the wall's bump rather than over the block's thickness. Wall and cap
+    nodes, and nodes shared with blocks outside the region, keep their positions; the mesh
+    boundary, hence the volume, is unchanged.
+
+    Cost: only the region's blocks are touched (straight positions, lattice, solve). The system is
+    first solved on the lattice of element corners (p^3 times fewer nodes, p times fewer CG
+    iterations), whose solution, interpolated, starts the conjugate gradients on the full lattice:
+    they then only remove the error at the scale of one element. Returns the number of moved nodes.
     """
     nb = topo.n_blocks
     per = n_el**3
     _, dmin, dmax = jacobian_extremes((points, cells, p))
-    ratio = _ratio(dmin, dmax).reshape(nb, per).min(axis=1)
+    ratio_el = _ratio(dmin, dmax)
+    ratio = ratio_el.reshape(nb, per).min(axis=1)
     flagged = ratio < RELAX_RATIO
     if not flagged.any():
         return 0
@@ -386,43 +400,214 @@ def _extend_wall_displacement(topo, ids, cells, bfaces, points, straight, p, n_e
         mark = np.zeros(topo.n_vertices_total, dtype=bool)
         mark[topo.block_corners[region]] = True
         region = mark[topo.block_corners].any(axis=1)
-    rcells = cells.reshape(nb, per, -1)[region].reshape(-1, cells.shape[1])
-    nodes = np.unique(rcells)
-    fixed = np.zeros(points.shape[0], dtype=bool)
+    rb = np.flatnonzero(region)
+    n, N = ids.shape[1], points.shape[0]
+    rids = ids[rb]  # (nbr, n, n, n)
+    fixed = np.zeros(N, dtype=bool)
     fixed[bfaces.ravel()] = True
-    fixed[cells.reshape(nb, per, -1)[~region].ravel()] = True
-    free = nodes[~fixed[nodes]]
+    mark = np.zeros(topo.n_vertices_total, dtype=bool)
+    mark[topo.block_corners[rb]] = True
+    ring = ids[np.flatnonzero(~region & mark[topo.block_corners].any(axis=1))]
+    for f in range(6):  # nodes shared with the blocks around the region lie on their faces
+        idx: list = [slice(None)] * 4
+        idx[1 + FACE_AXIS[f]] = 0 if FACE_SIDE[f] == 0 else n - 1
+        fixed[ring[tuple(idx)].ravel()] = True
+    inr = np.zeros(N, dtype=bool)
+    inr[rids.ravel()] = True
+    del ring
+    free, fix = np.flatnonzero(inr & ~fixed), np.flatnonzero(inr & fixed)
+    del inr, fixed
     if free.size == 0:
         return 0
-    lin = straight()
-    pl = _grid_pairs(p)
-    pairs = np.sort(np.concatenate([rcells[:, pl[:, 0]].reshape(-1, 1), rcells[:, pl[:, 1]].reshape(-1, 1)], 1), 1)
-    pairs = np.unique(pairs, axis=0)
-    loc = np.full(points.shape[0], -1, dtype=np.int64)
-    loc[nodes] = np.arange(nodes.size)
-    a, b = loc[pairs[:, 0]], loc[pairs[:, 1]]
-    w = 1.0 / np.maximum(np.sum((lin[pairs[:, 0]] - lin[pairs[:, 1]]) ** 2, axis=1), 1e-300)
-    k = nodes.size
-    W = sp.coo_matrix((np.concatenate([w, w]), (np.concatenate([a, b]), np.concatenate([b, a]))), shape=(k, k)).tocsr()
-    L = sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W
-    isf = ~fixed[nodes]
-    fi, bi = np.flatnonzero(isf), np.flatnonzero(~isf)
-    d = points[nodes] - lin[nodes]
-    rhs = -(L[fi][:, bi] @ d[bi])
-    A = L[fi][:, fi].tocsr()
-    jac = 1.0 / A.diagonal()
-    M = sp.linalg.LinearOperator(A.shape, matvec=lambda v: jac * v, dtype=np.float64)
-    d_free = np.empty((fi.size, 3))
-    for c in range(3):  # CG from the TFI displacement (sparse LU fills in badly on 3-D grids)
-        d_free[:, c] = cg(A, rhs[:, c], x0=d[fi, c], rtol=RELAX_RTOL, maxiter=RELAX_MAXITER, M=M)[0]
-    moved = nodes[fi]
+    nf = free.size
+    loc = np.full(N, -1, dtype=np.int32 if N < 2**31 else np.int64)
+    loc[free] = np.arange(nf)
+    loc[fix] = nf + np.arange(fix.size)
+    nodes = np.concatenate([free, fix])  # local numbering: free nodes first
+    lin = straight(rb)
+    X = lin[nodes]
+    d = points[nodes] - X
+    del lin
+    lat = loc[rids]
+    del rids, loc
+    # corner lattice first; its solution (interpolated) starts the full one
+    sol = d.copy()
+    if p > 1:
+        coarse = lat[:, ::p, ::p, ::p]
+        _harmonic(coarse, X, nf, sol, RELAX_MAXITER)
+        P = _prolongation(n_el, p)
+        start = np.empty_like(sol)
+        step = max(1, CHUNK_NODES // n**3)
+        for b0 in range(0, lat.shape[0], step):
+            c = sol[coarse[b0: b0 + step]]  # (nbc, c, c, c, 3)
+            start[lat[b0: b0 + step]] = np.einsum("ia,jb,kc,mabcd->mijkd", P, P, P, c, optimize=True)
+        sol[:nf] = start[:nf]
+        del start
+    if p == 1 or RELAX_FINE_ITER:
+        _harmonic(lat, X, nf, sol, RELAX_MAXITER if p == 1 else RELAX_FINE_ITER)
+    del lat
+    moved = free
     old = points[moved].copy()
-    points[moved] = lin[moved] + d_free
+    points[moved] = X[:nf] + sol[:nf]
+    rcells = cells.reshape(nb, per, -1)[rb].reshape(-1, cells.shape[1])
     _, dmin2, dmax2 = jacobian_extremes((points, rcells, p))
-    if _ratio(dmin2, dmax2).min() <= ratio[region].min():
+    before, after = ratio_el.reshape(nb, per)[rb].ravel(), _ratio(dmin2, dmax2)
+    # kept if fewer elements fold (sampled at the nodes), or as many and the worst is better
+    if (np.count_nonzero(after <= 0), -after.min()) >= (np.count_nonzero(before <= 0), -before.min()):
         points[moved] = old
         return 0
     return int(moved.size)
+
+
+def _prolongation(n_el: int, p: int) -> np.ndarray:
+    """(n_el p + 1, n_el + 1) linear interpolation from element corners to the node lattice of a
+    block edge (equispaced within each element: only a starting guess)."""
+    n = n_el * p + 1
+    i = np.arange(n)
+    a = np.minimum(i // p, n_el - 1)
+    t = (i - a * p) / p
+    P = np.zeros((n, n_el + 1))
+    P[i, a] += 1.0 - t
+    P[i, a + 1] += t
+    return P
+
+
+def _harmonic(lat: np.ndarray, X: np.ndarray, nf: int, d: np.ndarray, maxiter: int) -> int:
+    """Solve the graph Laplace equation of the lattice `lat` (nb, c, c, c) (node indices into
+    X (k, 3) and d (k, 3); indices < nf are free, the others fixed) with weights 1 / |edge|^2
+    of X, for d (in place at the free nodes of the lattice; d's values there start the
+    iteration). Jacobi-preconditioned conjugate gradients on the three components at once, to
+    RELAX_RTOL or maxiter iterations. Returns the number of iterations."""
+    k = X.shape[0]
+    mask = np.zeros(k, dtype=bool)
+    mask[lat.ravel()] = True
+    used = np.flatnonzero(mask)  # sorted: free nodes (< nf) first
+    del mask
+    nfc = int(np.searchsorted(used, nf))
+    if nfc == 0:
+        return 0
+    cl = np.full(k, -1, dtype=lat.dtype)
+    cl[used] = np.arange(used.size)
+    g = cl[lat]
+    del cl
+    lo, hi = [], []
+    for ax in range(1, 4):
+        s0 = [slice(None)] * 4
+        s1 = [slice(None)] * 4
+        s0[ax], s1[ax] = slice(0, -1), slice(1, None)
+        u, v = g[tuple(s0)].ravel(), g[tuple(s1)].ravel()
+        lo.append(np.minimum(u, v))
+        hi.append(np.maximum(u, v))
+    lo, hi = np.concatenate(lo), np.concatenate(hi)
+    m = used.size
+    # edges shared by neighbouring blocks appear once per block: the CSR structure dedups them
+    U = sp.csr_matrix((np.ones(lo.size, dtype=np.float32), (lo, hi)), shape=(m, m))
+    del lo, hi
+    rows = np.repeat(np.arange(m, dtype=U.indices.dtype), np.diff(U.indptr))
+    Xu = X[used]
+    U.data = (1.0 / np.maximum(np.sum((Xu[rows] - Xu[U.indices]) ** 2, axis=1), 1e-300))
+    del rows, Xu
+    W = (U + U.T).tocsr()
+    del U
+    deg = np.asarray(W.sum(axis=1)).ravel()[:nfc]
+    Wff = W[:nfc, :nfc]
+    rhs = W[:nfc, nfc:] @ d[used[nfc:]]
+    del W
+    x = np.ascontiguousarray(d[used[:nfc]])
+    tol2 = (RELAX_RTOL * np.linalg.norm(rhs, axis=0)) ** 2
+    it = _pcg(Wff.indptr, Wff.indices, Wff.data, deg, np.ascontiguousarray(rhs), x, tol2, maxiter)
+    d[used[:nfc]] = x
+    return it
+
+
+@njit(parallel=True, cache=True)
+def _pcg(indptr, indices, data, deg, b, x, tol2, maxiter):  # pragma: no cover (compiled)
+    """Jacobi-preconditioned conjugate gradients for (diag(deg) - W) x = b on the three columns
+    of b (k, 3) at once, in place in x (the start); W (CSR indptr, indices, data) holds the
+    off-diagonal weights. Stops when every column's |r|^2 is below tol2 (3,); returns the
+    number of iterations. Fused loops: one pass over the matrix and two over the vectors per
+    iteration, no temporaries."""
+    n = b.shape[0]
+    r = np.empty_like(b)
+    q = np.empty_like(b)
+    Aq = np.empty_like(b)
+    rz0 = rz1 = rz2 = 0.0
+    rr0 = rr1 = rr2 = 0.0
+    for i in prange(n):
+        s0 = deg[i] * x[i, 0]
+        s1 = deg[i] * x[i, 1]
+        s2 = deg[i] * x[i, 2]
+        for k in range(indptr[i], indptr[i + 1]):
+            w = data[k]
+            j = indices[k]
+            s0 -= w * x[j, 0]
+            s1 -= w * x[j, 1]
+            s2 -= w * x[j, 2]
+        e0 = b[i, 0] - s0
+        e1 = b[i, 1] - s1
+        e2 = b[i, 2] - s2
+        r[i, 0] = e0
+        r[i, 1] = e1
+        r[i, 2] = e2
+        q[i, 0] = e0 / deg[i]
+        q[i, 1] = e1 / deg[i]
+        q[i, 2] = e2 / deg[i]
+        rz0 += e0 * e0 / deg[i]
+        rz1 += e1 * e1 / deg[i]
+        rz2 += e2 * e2 / deg[i]
+        rr0 += e0 * e0
+        rr1 += e1 * e1
+        rr2 += e2 * e2
+    it = 0
+    while it < maxiter and not (rr0 <= tol2[0] and rr1 <= tol2[1] and rr2 <= tol2[2]):
+        p0 = p1 = p2 = 0.0
+        for i in prange(n):
+            s0 = deg[i] * q[i, 0]
+            s1 = deg[i] * q[i, 1]
+            s2 = deg[i] * q[i, 2]
+            for k in range(indptr[i], indptr[i + 1]):
+                w = data[k]
+                j = indices[k]
+                s0 -= w * q[j, 0]
+                s1 -= w * q[j, 1]
+                s2 -= w * q[j, 2]
+            Aq[i, 0] = s0
+            Aq[i, 1] = s1
+            Aq[i, 2] = s2
+            p0 += q[i, 0] * s0
+            p1 += q[i, 1] * s1
+            p2 += q[i, 2] * s2
+        a0 = rz0 / p0 if p0 > 0 else 0.0
+        a1 = rz1 / p1 if p1 > 0 else 0.0
+        a2 = rz2 / p2 if p2 > 0 else 0.0
+        n0 = n1 = n2 = 0.0
+        rr0 = rr1 = rr2 = 0.0
+        for i in prange(n):
+            x[i, 0] += a0 * q[i, 0]
+            x[i, 1] += a1 * q[i, 1]
+            x[i, 2] += a2 * q[i, 2]
+            e0 = r[i, 0] - a0 * Aq[i, 0]
+            e1 = r[i, 1] - a1 * Aq[i, 1]
+            e2 = r[i, 2] - a2 * Aq[i, 2]
+            r[i, 0] = e0
+            r[i, 1] = e1
+            r[i, 2] = e2
+            n0 += e0 * e0 / deg[i]
+            n1 += e1 * e1 / deg[i]
+            n2 += e2 * e2 / deg[i]
+            rr0 += e0 * e0
+            rr1 += e1 * e1
+            rr2 += e2 * e2
+        b0 = n0 / rz0 if rz0 > 0 else 0.0
+        b1 = n1 / rz1 if rz1 > 0 else 0.0
+        b2 = n2 / rz2 if rz2 > 0 else 0.0
+        for i in prange(n):
+            q[i, 0] = r[i, 0] / deg[i] + b0 * q[i, 0]
+            q[i, 1] = r[i, 1] / deg[i] + b1 * q[i, 1]
+            q[i, 2] = r[i, 2] / deg[i] + b2 * q[i, 2]
+        rz0, rz1, rz2 = n0, n1, n2
+        it += 1
+    return it
 
 
 def _ratio(dmin: np.ndarray, dmax: np.ndarray) -> np.ndarray:
