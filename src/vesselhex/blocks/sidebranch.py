@@ -35,13 +35,14 @@ ONWARD_ANGLE = 0.0     # deg, smallest angle between the side branch and either 
                        # through the junction (a branch running on from one parent is a Y, not a T)
 RIM_FACTOR = 1.3       # rim half-width around the parent: asin(RIM_FACTOR r_b / r_p)
 RIM_ANGLES = (12.0, 60.0)  # deg, clamp of that half-angle
+BUMP = 0.15            # the rim stands at most this far (x r_b) above the parent's wall
 FLARE_GAP = 0.3        # side branch section's lowest point this far (x r_b) outside the parent's tube
 SHRINK = 0.7           # (a, b) extent of the shrunken region, fraction of the patch's
 LIFT = 0.5             # bottom pillow thickness, fraction of the parent's ring thickness
 N_RAYS = 16            # rays of the clean-section test
-FLARE_LAYERS = 2       # block layers of the flare
+FLARE_LAYERS = 3       # block layers of the flare
 TILT = 0.5             # the first section leans by this fraction of the branch's inclination
-DISK_SLOPE = 40.0      # deg, the disk's ring quads dip below the parent's wall at the rim by this angle
+DISK_SLOPE = 65.0      # deg, the disk's ring quads dip below the parent's wall at the rim by this angle
 
 
 @dataclass
@@ -125,6 +126,23 @@ def _section_rays(surface, centre, normal, radius, n_rays=N_RAYS):
 
 def _clean(ratio: np.ndarray, clean_ratio: float) -> np.ndarray:
     return np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1) <= np.log(clean_ratio)
+
+
+def _rim_flat(surface, centre, normal, radius, u, alpha, tol) -> np.ndarray:
+    """(k,) whether the wall along rays at 0, +-alpha from u (projected into each section plane)
+    is within tol of the section's own radius (median of the rays facing away from u)."""
+    from vesselhex.blocks.build import _rays
+
+    w = u[None] - (normal @ u)[:, None] * normal
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    v = np.cross(normal, w)
+    ang = np.concatenate([[-alpha, 0.0, alpha], np.radians([90, 135, 180, 225, 270])])
+    dirs = np.cos(ang)[None, :, None] * w[:, None] + np.sin(ang)[None, :, None] * v[:, None]
+    n = len(ang)
+    t, hit = _rays(surface, np.repeat(centre, n, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * radius, n))
+    t = np.where(hit, t, np.inf).reshape(-1, n)
+    ref = np.median(t[:, 3:], axis=1)
+    return np.max(t[:, :3], axis=1) <= ref + tol
 
 
 # ----------------------------------------------------------------------------- planning
@@ -285,7 +303,9 @@ def _layout(surface, P, R, deg, chain, side, X, opt, Polyline, _branch_radii):
     if sin < np.sin(np.radians(SIDE_ANGLE)):
         return None
     foot = r_b / sin
-    # lo / hi: the first clean parent sections beyond the footprint
+    alpha = float(np.clip(np.degrees(np.arcsin(min(1.0, RIM_FACTOR * r_b / r_p))), *RIM_ANGLES))
+    # lo / hi: the first clean parent sections beyond the footprint whose rim (rays at 0, +-alpha
+    # from the side branch) stands at most BUMP r_b above the parent's wall (the fillet's foot)
     steps = foot + r_b * (0.15 + 0.1 * np.arange(40))
     off = []
     for sign in (-1.0, 1.0):
@@ -297,6 +317,7 @@ def _layout(surface, P, R, deg, chain, side, X, opt, Polyline, _branch_radii):
         c, rr, _ = ch.at(s_c)
         nrm = smooth_tangent(ch, s_c, rr)
         clean = _clean(_section_rays(surface, c, nrm, rr), opt.clean_ratio)
+        clean &= _rim_flat(surface, c, nrm, rr, u, np.radians(alpha), BUMP * r_b)
         if not clean.any():
             return None
         off.append(float(s_c[int(np.argmax(clean))]) - sX)
@@ -327,7 +348,6 @@ def _layout(surface, P, R, deg, chain, side, X, opt, Polyline, _branch_radii):
     if not len(good):
         return None
     t_flare = float(min(tc[good[0]] + 0.1 * r_b, cap))
-    alpha = float(np.clip(np.degrees(np.arcsin(min(1.0, RIM_FACTOR * r_b / r_p))), *RIM_ANGLES))
     return Attachment(X=int(X), u=u, r_b=r_b, r_p=r_p, off=np.array([off[0], s0 - sX, off[1]]),
                       raw=(s0 - foot - sX, s0 + foot - sX), t_flare=t_flare, alpha=np.radians(alpha))
 
@@ -383,15 +403,29 @@ def insert_sections(pl, path, P, s_list, n_list, atts, opt):
     is_f = np.concatenate([np.zeros(len(keep_s), bool), np.ones(len(forced), bool)])
     o = np.argsort(S, kind="stable")
     S, N, is_f = list(S[o]), list(N[o]), list(is_f[o])
-    # drop unforced sections that cut a neighbour inside the vessel
-    while True:
+    def cuts(S, N):
         pos, rad, _ = pl.at(np.asarray(S))
         NN = np.asarray(N)
         gap = np.diff(pos, axis=0)
         sin = np.linalg.norm(np.cross(NN[:-1], NN[1:]), axis=1)
         need = 1.25 * np.maximum(rad[:-1], rad[1:]) * sin
-        ok = (np.einsum("ij,ij->i", gap, NN[:-1]) >= need) & (np.einsum("ij,ij->i", gap, NN[1:]) >= need)
-        bad = np.flatnonzero(~ok)
+        return ~((np.einsum("ij,ij->i", gap, NN[:-1]) >= need) & (np.einsum("ij,ij->i", gap, NN[1:]) >= need))
+
+    # forced sections turning too fast (a bend inside a window): smooth their normals along the chain
+    for _ in range(40):
+        bad = np.flatnonzero(cuts(S, N))
+        if not any(is_f[i] or is_f[i + 1] for i in bad):
+            break
+        NN = np.asarray(N)
+        sm = NN.copy()
+        sm[1:-1] = NN[:-2] + 2 * NN[1:-1] + NN[2:]
+        sm /= np.linalg.norm(sm, axis=1, keepdims=True)
+        for i in range(1, len(S) - 1):
+            if is_f[i]:
+                N[i] = sm[i]
+    # drop unforced sections that cut a neighbour inside the vessel
+    while True:
+        bad = np.flatnonzero(cuts(S, N))
         drop = None
         for i in bad:
             for j in (i + 1, i) if not is_f[i + 1] else (i, i + 1):
