@@ -35,6 +35,7 @@ ONWARD_ANGLE = 0.0     # deg, smallest angle between the side branch and either 
                        # through the junction (a branch running on from one parent is a Y, not a T)
 RIM_FACTOR = 1.3       # rim half-width around the parent: asin(RIM_FACTOR r_b / r_p)
 RIM_ANGLES = (12.0, 60.0)  # deg, clamp of that half-angle
+SHARED_RIM = "mean"     # rim angle of a section shared by two openings: "max" or "mean"
 BUMP = 0.15            # the rim stands at most this far (x r_b) above the parent's wall
 FLARE_GAP = 0.3        # side branch section's lowest point this far (x r_b) outside the parent's tube
 SHRINK = 0.7           # (a, b) extent of the shrunken region, fraction of the patch's
@@ -512,11 +513,18 @@ def set_rims(surface, atts, sec_v, sec_pos, sec_e1, sec_e2, sec_rad, sec_nrm) ->
     from vesselhex.blocks.build import _plane_dirs, _wall_points
 
     ss, dd, gg = [], [], []
+    # a section shared by two openings (same node k) takes the combination SHARED_RIM of their angles
+    per_sec: dict = {}
+    for a in atts:
+        for sec in a.secs:
+            per_sec.setdefault((int(sec), a.m_k), []).append(a.alpha)
     for a in atts:
         for sec in a.secs:
             base = T.WALL_ANGLES[a.m_k]
-            ang = base + np.array([-a.alpha, a.alpha])
-            gam = base + 0.5 * (np.array([-a.alpha, a.alpha]) + np.array([-np.pi / 4, np.pi / 4]))
+            al = per_sec[(int(sec), a.m_k)]
+            alpha = max(al) if SHARED_RIM == "max" else float(np.mean(al))
+            ang = base + np.array([-alpha, alpha])
+            gam = base + 0.5 * (np.array([-alpha, alpha]) + np.array([-np.pi / 4, np.pi / 4]))
             dd.append(_plane_dirs(sec_e1[sec][None], sec_e2[sec][None], ang)[0])
             gg.append(_plane_dirs(sec_e1[sec][None], sec_e2[sec][None], gam)[0])
             ss.append(sec)
