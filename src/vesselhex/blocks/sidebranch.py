@@ -36,6 +36,8 @@ ONWARD_ANGLE = 0.0     # deg, smallest angle between the side branch and either 
 RIM_FACTOR = 1.3       # rim half-width around the parent: asin(RIM_FACTOR r_b / r_p)
 RIM_ANGLES = (12.0, 60.0)  # deg, clamp of that half-angle
 SHARED_RIM = "mean"     # rim angle of a section shared by two openings: "max" or "mean"
+HERMITE = 0.0          # tangent length of the flare's sweep, x the disk-to-section distance (0: straight)
+MID_SHIFT = 0.0        # the mid section moves this fraction of the way to below the first section
 BUMP = 0.15            # the rim stands at most this far (x r_b) above the parent's wall
 FLARE_GAP = 0.3        # side branch section's lowest point this far (x r_b) outside the parent's tube
 SHRINK = 0.7           # (a, b) extent of the shrunken region, fraction of the patch's
@@ -349,7 +351,11 @@ def _layout(surface, P, R, deg, chain, side, X, opt, Polyline, _branch_radii):
     if not len(good):
         return None
     t_flare = float(min(tc[good[0]] + 0.1 * r_b, cap))
-    return Attachment(X=int(X), u=u, r_b=r_b, r_p=r_p, off=np.array([off[0], s0 - sX, off[1]]),
+    # a leaning branch's first section stands off the opening's centre: the disk's centre follows
+    _, s_f = _dist_to_polyline(sd.at(np.array([t_flare]))[0], ch.p)
+    lo_, hi_ = off[0] + sX, off[1] + sX
+    s_mid = float(np.clip(s0 + MID_SHIFT * (s_f[0] - s0), lo_ + 0.3 * (hi_ - lo_), hi_ - 0.3 * (hi_ - lo_)))
+    return Attachment(X=int(X), u=u, r_b=r_b, r_p=r_p, off=np.array([off[0], s_mid - sX, off[1]]),
                       raw=(s0 - foot - sX, s0 + foot - sX), t_flare=t_flare, alpha=np.radians(alpha))
 
 
@@ -661,8 +667,14 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
     D_pos = np.array([pos_of[int(i)] for i in disk])
     B_pos = allv[sec_nodes]
     rings = [disk]
+    # rings on a Hermite sweep: leaving the disk along the parent's outward normal, arriving at the
+    # section along the branch (a leaning branch's flare bends instead of shearing)
+    n_d = top[1, 1] - bot[1, 1]
+    n_d /= np.linalg.norm(n_d)
+    Lh = HERMITE * np.linalg.norm(B_pos[T.inner_id(0, 0)] - D_pos[T.inner_id(0, 0)])
     for f in np.arange(1, FLARE_LAYERS) / FLARE_LAYERS:
-        X = (1 - f) * D_pos + f * B_pos
+        h00, h10, h01, h11 = 2 * f**3 - 3 * f**2 + 1, f**3 - 2 * f**2 + f, -2 * f**3 + 3 * f**2, f**3 - f**2
+        X = h00 * D_pos + h01 * B_pos + Lh * (h10 * n_d + h11 * side_out)[None]
         c = X[T.inner_id(0, 0)]
         d = X[9:] - c
         L = np.linalg.norm(d, axis=1)
