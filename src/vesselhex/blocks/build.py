@@ -17,7 +17,7 @@ Construction (../shared/BLOCKS.md, paper section 2):
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -512,12 +512,26 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
 
     terminal_planes: optional {terminal point id: (centre (3,), outward normal (3,))}: the cap
     plane of that terminal (e.g. an open rim's plane); default: the plane through the terminal
-    point perpendicular to its end segment."""
+    point perpendicular to its end segment.
+    Side branches attached by a flare (options.attach) whose blocks come out folded fall back to
+    the half-tube junction (the structure is built again without them)."""
     opt = options or BlockOptions()
     opt.check()
+    exclude: set = set()
+    for _ in range(4):
+        result = _build_blocks(skeleton, surface, opt, terminal_planes, frozenset(exclude))
+        if isinstance(result, BlockStructure):
+            return result
+        exclude |= result
+    return _build_blocks(skeleton, surface, replace(opt, attach=0.0), terminal_planes, frozenset())
+
+
+def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_planes, exclude: frozenset):
+    """build_blocks' body; returns the set of side-branch junctions to leave out instead of a
+    structure when their attachment blocks fold."""
     sk = skeleton
     paths = branch_paths(sk)
-    plan = SB.plan_attachments(sk, paths, surface, opt) if opt.attach > 0 else None
+    plan = SB.plan_attachments(sk, paths, surface, opt, exclude) if opt.attach > 0 else None
     if plan is not None:
         paths = plan.paths
     P, R, deg, paths, hubs = _hubs(SB._DegreeView(sk, plan.degree) if plan else sk, paths, opt)
@@ -705,6 +719,14 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
         keep = np.ones(len(H), dtype=bool)
         keep[np.concatenate(removed)] = False
         H, hb = H[keep], hb[keep]
+    if atts:  # folded attachment blocks: build again without those side branches
+        J = corner_jacobians(V, H)
+        flip = np.all(J < 0, axis=1)
+        ok = np.where(flip[:, None], -J, J).min(axis=1) > 0
+        first = len(jinfo) + 1
+        bad = {atts[-int(b) - first].X for b in np.unique(hb[~ok]) if -int(b) >= first}
+        if bad:
+            return bad
     H = _orient(V, H)
 
     # --- caps

@@ -233,12 +233,12 @@ def join_chains(paths: list, through: dict) -> tuple[list, dict]:
     return out + rest, chain_of
 
 
-def plan_attachments(sk, paths: list, surface, opt):
+def plan_attachments(sk, paths: list, surface, opt, exclude=frozenset()):
     """Choose the side-branch junctions, join their parents into chains and lay out each opening.
     Returns a Plan (paths, degree view, attachments) or None when no junction qualifies."""
     from vesselhex.blocks.build import Polyline, _branch_radii
 
-    cand = _candidates(sk, paths, opt)
+    cand = {X: v for X, v in _candidates(sk, paths, opt).items() if X not in exclude}
     P, R = sk.points, sk.radii
     for _ in range(6):
         if not cand:
