@@ -518,8 +518,13 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
     opt = options or BlockOptions()
     opt.check()
     exclude: set = set()
-    for _ in range(4):
-        result = _build_blocks(skeleton, surface, opt, terminal_planes, frozenset(exclude))
+    for _ in range(4 if opt.attach > 0 else 1):
+        try:
+            result = _build_blocks(skeleton, surface, opt, terminal_planes, frozenset(exclude))
+        except MeshingError:
+            if opt.attach <= 0:
+                raise
+            break  # an attachment could not be laid out: none at all
         if isinstance(result, BlockStructure):
             return result
         exclude |= result

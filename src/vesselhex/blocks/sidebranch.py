@@ -64,7 +64,9 @@ class Attachment:
     chain: int = -1
     side: tuple = (-1, -1)
     secs: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=np.int64))  # global section ids
-    m_k: int = 0
+    m_k: int = 0            # wall node of the mid section facing the side branch
+    local: tuple = ()       # (lo, mid, hi) section indices within the chain
+    dir_k: np.ndarray = field(default_factory=lambda: np.zeros(3))  # direction of wall node k (mid)
 
 
 @dataclass
