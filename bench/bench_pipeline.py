@@ -69,7 +69,7 @@ def worker(source: str, order: int, n_el: int, out_dir: Path, auto: bool = False
         c0 = time.process_time()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            blocks, mesh, _ = build_and_mesh(sk, surface, order, n_el, timer=timer)
+            blocks, mesh, info = build_and_mesh(sk, surface, order, n_el, timer=timer)
         c_all = time.process_time() - c0
         for name, key in (("blocks", "blocks"), ("mesh", "mesh"), ("validity", "quality"), ("untangle", "untangle")):
             if key in timer.t:
@@ -81,24 +81,33 @@ def worker(source: str, order: int, n_el: int, out_dir: Path, auto: bool = False
             warnings.simplefilter("ignore")
             blocks = stage("blocks", lambda: build_blocks(sk, surface))
         mesh = stage("mesh", lambda: generate_mesh(blocks, surface, order=order, n_el=n_el))
-    report = stage("quality", lambda: quality_report(mesh))
+    report = stage("quality", lambda: quality_report(mesh, n_not_proven=info["uncertified"] if auto else None))
     msh = out_dir / f"bench_p{order}_n{n_el}.msh"
     vtu = out_dir / f"bench_p{order}_n{n_el}.vtu"
     stage("write_msh", lambda: write_msh(msh, mesh, version="4.1", binary=True))
     # the CLI writes the scaled Jacobian with the .vtu: include it
     stage("write_vtu", lambda: write_vtu(vtu, mesh, {"scaled_jacobian": scaled_jacobian(mesh),
                                                      "block_id": mesh.cell_block}))
-    return {"order": order, "n_el": n_el, "blocks": blocks.n_blocks, "cells": mesh.n_cells,
+    extra = {}
+    if auto:
+        u = info.get("untangled") or {}
+        extra = {"auto": {"variant": info["variant"], "tried": info["tried"], "proxy": info.get("proxy"),
+                          "uncertified": info["uncertified"],
+                          "untangle": {k: u[k] for k in ("before", "after", "region", "seconds") if k in u}}}
+    return {**extra, "order": order, "n_el": n_el, "blocks": blocks.n_blocks, "cells": mesh.n_cells,
             "nodes": mesh.n_points, "times": t, "cpu": cpu, "rss_mb": rss, "import_s": t_import,
             "total_s": sum(t.values()), "cpu_s": sum(cpu.values()), "peak_mb": peak_mb(),
             "msh_mb": msh.stat().st_size / 2**20, "vtu_mb": vtu.stat().st_size / 2**20,
             "sj_min": report["scaled_jacobian"]["min"], "sj_median": report["scaled_jacobian"]["median"],
-            "n_invalid": report["scaled_jacobian"]["n_invalid"]}
+            "n_invalid": report["scaled_jacobian"]["n_invalid"],
+            "n_not_proven": report.get("det_jacobian_bound", {}).get("n_not_positive"),
+            "load": os.getloadavg()}
 
 
 def run_config(source: str, order: int, n_el: int, out_dir: Path, auto: bool = False) -> dict:
     cmd = [sys.executable, __file__, "--worker", source, str(order), str(n_el), str(out_dir), str(int(auto))]
     t0 = time.perf_counter()
+    load0 = os.getloadavg()[0]
     r = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if r.returncode != 0:
@@ -106,6 +115,7 @@ def run_config(source: str, order: int, n_el: int, out_dir: Path, auto: bool = F
         return {"order": order, "n_el": n_el, "error": last, "process_s": wall}
     res = json.loads(r.stdout.strip().splitlines()[-1])
     res["process_s"] = wall
+    res["load_before"] = load0
     return res
 
 
@@ -138,7 +148,13 @@ def print_table(results: list[dict], label: str) -> None:
             continue
         print(f"  {tag}: {r['blocks']} blocks, {r['cells']:,} elements, {r['nodes']:,} nodes; "
               f".msh {r['msh_mb']:.0f} MB, .vtu {r['vtu_mb']:.0f} MB; scaled Jacobian min {r['sj_min']:.3f} "
-              f"median {r['sj_median']:.3f}, {r['n_invalid']} invalid; imports {r['import_s']:.1f} s")
+              f"median {r['sj_median']:.3f}, {r['n_invalid']} invalid, {r['n_not_proven']} not proven valid "
+              f"(Bezier); imports {r['import_s']:.1f} s; 1-min load {r['load_before']:.2f} before, "
+              f"{r['load'][0]:.2f} after")
+        if "auto" in r:
+            a = r["auto"]
+            print(f"    automatic path: proxy ranking (invalid, min SJ, variant) {a['proxy']}; meshed at full "
+                  f"resolution (invalid, min SJ) {a['tried']}, kept variant {a['variant']}; untangling {a['untangle']}")
         if (r["order"], r["n_el"]) == (3, 12):
             ok = r["total_s"] < TARGET_S and r["peak_mb"] < TARGET_GB * 1024
             print(f"  target p=3 n_el=12: < {TARGET_S:.0f} s and < {TARGET_GB:.0f} GB: "

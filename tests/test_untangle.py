@@ -33,7 +33,7 @@ def test_untangle_leaves_a_valid_mesh_alone():
     m = structured_hex_mesh(4, 1, warp=0.2)
     X0 = m.points.copy()
     rep = untangle(m)
-    assert rep == {"before": 0, "after": 0, "moved": 0}
+    assert (rep["before"], rep["after"], rep["moved"], rep["cells"].size) == (0, 0, 0, 0)
     assert np.array_equal(m.points, X0)
 
 
@@ -163,3 +163,46 @@ def test_linear_hex_positive_at_its_corners_can_fold_inside(gmsh_api, tmp_path):
     q = gmsh_min_det_jac(gmsh_api, m, tmp_path / "h.msh")
     assert q[0] <= 0  # gmsh says folded
     assert quality_report(m)["det_jacobian_bound"]["n_not_positive"] == 1
+
+
+def test_untangle_works_on_the_fold_not_the_mesh(gmsh_api, tmp_path):
+    # a p=2 fold in one corner of a 14^3 mesh: untangle looks only at a sub-mesh around it (the
+    # cells it reports), nodes elsewhere keep their exact bits, the result is valid in gmsh, and
+    # a given seed gives the same as the computed one
+    p, n = 2, 14
+    m = structured_hex_mesh(n, p)
+    k = n * p + 1
+    node = 3 + k * 3  # a high-order wall node (z = 0) near the corner x = y = 0
+    m.points[node, 2] += 0.7 / n
+    seed = curved_validity(m) <= 0
+    assert 1 <= seed.sum() <= 4
+    X0 = m.points.copy()
+    rep = untangle(m)
+    assert rep["after"] == 0 and rep["before"] == seed.sum()
+    assert rep["cells"].size < 0.1 * m.n_cells  # layers + 2 rings of cells around the fold
+    touched = np.unique(m.cells[rep["cells"]])
+    rest = np.setdiff1d(np.arange(m.n_points), touched)
+    assert np.array_equal(m.points[rest], X0[rest])
+    moved = np.flatnonzero(np.any(m.points != X0, axis=1))
+    # nodes shared with cells outside the sub-mesh stay too
+    outside = np.setdiff1d(np.arange(m.n_cells), rep["cells"])
+    assert not np.isin(moved, m.cells[outside]).any()
+    assert np.all(gmsh_min_det_jac(gmsh_api, m, tmp_path / "m.msh") > 0)
+    Y = m.points.copy()
+    m.points[:] = X0
+    rep2 = untangle(m, seed=seed)
+    assert np.array_equal(m.points, Y) and np.array_equal(rep2["cells"], rep["cells"])
+
+
+def test_untangle_time_bound_covers_the_whole_stage():
+    # many folds and a budget of 1 s: setup, optimisation and certification all fit in it
+    m = structured_hex_mesh(10, 2)
+    rng = np.random.default_rng(0)
+    inner = np.flatnonzero(np.all((m.points > 0.05) & (m.points < 0.95), axis=1))
+    pick = rng.choice(inner, 200, replace=False)
+    m.points[pick] += rng.normal(0, 0.06, (200, 3))
+    t = __import__("time").perf_counter()
+    rep = untangle(m, time_limit=1.0)
+    dt = __import__("time").perf_counter() - t
+    assert rep["before"] > 10
+    assert dt < 2.0 and rep["seconds"] < 2.0, dt

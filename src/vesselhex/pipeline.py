@@ -136,11 +136,10 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     variants = (block_variants(block_options, len(skeleton.junctions())) if auto
                 else [block_options or BlockOptions()])
     best, tried, last_error = None, [], None
-    ranked, built = list(range(len(variants))), {}
+    ranked, built, score, decisive = list(range(len(variants))), {}, [], False
     if len(variants) > 1 and order * n_el > PROXY_N_EL:
         # rank the variants on a cheap mesh (linear, PROXY_N_EL elements per block edge) and mesh
         # at the requested resolution only the most promising ones
-        score = []
         for k, opt in enumerate(variants):
             try:
                 with timer("blocks"):
@@ -156,6 +155,8 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
             if bad == 0 and k == 0:
                 break
         ranked = [k for _, _, k in sorted(score)][:FULL_TRIES]
+    from vesselhex.mesh.untangle import curved_validity, sampled_validity, untangle
+
     for k in ranked:
         opt = variants[k]
         try:
@@ -168,39 +169,56 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
             last_error = last_error or exc  # report the failure of the requested options
             continue
         with timer("quality"):
-            bad, qmin = mesh_validity(mesh)
+            sj, ratio = sampled_validity(mesh)  # as mesh_validity, per element, with the ratio
+            bad, qmin = int(np.count_nonzero(~(sj > 0))), float(sj.min()) if sj.size else 1.0
         tried.append((bad, qmin))
         if best is None or (bad, -qmin) < (best[0], -best[1]):
-            best = (bad, qmin, k, blocks, mesh)
-        if bad == 0:
+            best = (bad, qmin, k, blocks, mesh, sj, ratio)
+        if bad == 0 or len(tried) >= FULL_TRIES:
             break
+        if k == ranked[0] and decisive:
+            break  # the proxy ranked this one far ahead: a second full mesh would not be better
     if best is None:
         raise last_error
-    bad, qmin, k, blocks, mesh = best
+    bad, qmin, k, blocks, mesh, sj, ratio = best
     untangled = None
-    from vesselhex.mesh.untangle import curved_validity, untangle
-
     # curved elements: sampling misses folds between the samples; the Bezier certificate (the
     # criterion of gmsh's minDetJac) does not
     with timer("quality"):
-        unc = int(np.count_nonzero(curved_validity(mesh) <= 0))
+        bound = curved_validity(mesh, ratio=ratio)
+        unc = int(np.count_nonzero(bound <= 0))
     if bad or unc:
-        saved = mesh.points.copy()
+        # the whole stage is bounded and costs in proportion to the folded region: untangle
+        # works on a sub-mesh around the seed and reports the cells it may have changed, whose
+        # checks alone are redone here
+        t0 = time.perf_counter()
         with timer("untangle"):
-            untangled = untangle(mesh, time_limit=UNTANGLE_SECONDS, surface=surface)
-            bad2, q2 = mesh_validity(mesh)
-        unc2 = untangled["after"] if mesh.order > 1 else int(np.count_nonzero(curved_validity(mesh) <= 0))
-        if (bad2, unc2, -q2) < (bad, unc, -qmin):
-            bad, unc, qmin = bad2, unc2, q2
-        else:
-            mesh.points[:] = saved
+            untangled = untangle(mesh, time_limit=UNTANGLE_SECONDS, surface=surface, seed=~(sj > 0) | (bound <= 0))
+            cid = untangled["cells"]
+            sj2 = sj.copy()
+            sj2[cid], r2 = sampled_validity(mesh, cid, gauss=mesh.cells.size < 2_000_000)
+            if mesh.order > 1:
+                unc2 = untangled["after"]
+            else:
+                b2 = bound.copy()
+                b2[cid] = curved_validity(mesh, ratio=r2, cells=cid)
+                unc2 = int(np.count_nonzero(b2 <= 0))
+            bad2, q2 = int(np.count_nonzero(~(sj2 > 0))), float(sj2.min())
+            if (bad2, unc2, -q2) < (bad, unc, -qmin):
+                bad, unc, qmin = bad2, unc2, q2
+            else:
+                nodes, old = untangled["undo"]
+                mesh.points[nodes] = old
+        untangled = {key: v for key, v in untangled.items() if key not in ("cells", "undo")}
+        untangled["stage_seconds"] = time.perf_counter() - t0
     if bad or unc:
         import warnings
 
         warnings.warn(f"{bad} element(s) with a non-positive sampled Jacobian and {unc} element(s) not "
                       f"proven valid remain (min scaled Jacobian {qmin:.3g}) after {len(variants)} block "
                       f"structure(s), {len(tried)} meshed at full resolution, and untangling", stacklevel=2)
-    return blocks, mesh, {"variant": k, "tried": tried, "untangled": untangled, "uncertified": int(unc)}
+    return blocks, mesh, {"variant": k, "tried": tried, "untangled": untangled, "uncertified": int(unc),
+                          "proxy": [(int(b), -float(q), int(v)) for b, q, v in sorted(score)]}
 
 
 def _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, timer, caps=None,

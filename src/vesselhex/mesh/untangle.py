@@ -73,27 +73,100 @@ def _energy(X, H, delta):
 
 
 def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
-             surface=None) -> dict:
+             surface=None, seed: np.ndarray | None = None) -> dict:
     """Untangle the folded elements of `mesh` in place (mesh.points): linear meshes through
     the corner form (untangle_linear: first with the wall fixed, then, where folds remain and a
     surface is given, with wall nodes sliding along it), curved ones through their true Jacobian
-    (untangle_curved); all of it within about time_limit seconds. Returns the report of the one
-    applied."""
+    (untangle_curved, after the node lattice where it folds); all of it, setup and certification
+    included, within about time_limit seconds.
+
+    seed: (ne,) bool, the elements to repair (folded or not proven valid); computed when not
+    given (corner Jacobians for p = 1, Bezier bounds for p >= 2: a pass over the whole mesh).
+    Everything else costs in proportion to the seed: the work is done on the sub-mesh of the
+    seed grown by layers + 2 layers of elements, whose nodes shared with the rest stay fixed.
+    Returns the report of the stage applied ("before" / "after": folded or uncertified
+    elements, all of which are in the seed) with "cells": (k,) the sub-mesh's elements (the only
+    ones whose geometry can have changed), "undo": (node ids, their positions before) and
+    "seconds"."""
     t0 = time.perf_counter()
     left = lambda: max(0.0, time_limit - (time.perf_counter() - t0))  # noqa: E731
-    if int(mesh.order) == 1:
-        rep = untangle_linear(mesh, layers, max_iter, time_limit=0.5 * time_limit)
+    p = int(mesh.order)
+    if seed is None:
+        seed = (_folded(mesh.points, sub_hexes(mesh.cells, 1)) if p == 1
+                else curved_validity(mesh) <= 0)
+    seed = np.asarray(seed, dtype=bool)
+    if not seed.any():
+        return {"before": 0, "after": 0, "moved": 0, "cells": np.zeros(0, dtype=np.int64),
+                "undo": (np.zeros(0, dtype=np.int64), np.zeros((0, 3))), "seconds": time.perf_counter() - t0}
+    cid = np.flatnonzero(_element_neighbourhood(mesh.cells, seed, layers + 2, mesh.n_points, p))
+    sub, used, pinned = _submesh(mesh, cid)
+    undo = (used, sub.points.copy())
+    if p == 1:
+        rep = untangle_linear(sub, layers, max_iter, time_limit=0.5 * left(), pinned=pinned)
         if rep["after"] and surface is not None:
-            slid = untangle_linear(mesh, layers, max_iter, surface=surface, time_limit=left())
+            slid = untangle_linear(sub, layers, max_iter, surface=surface, time_limit=left(), pinned=pinned)
             rep = {**slid, "before": rep["before"], "slid": True}
-        return rep
-    first = None
-    if surface is not None:  # folds of the node lattice first, wall nodes sliding (a folded wall)
-        H_all = sub_hexes(mesh.cells, int(mesh.order))
-        if _folded(mesh.points, H_all).any():
-            first = untangle_linear(mesh, layers, max_iter, surface=surface, time_limit=0.5 * time_limit)
-    rep = untangle_curved(mesh, layers, max_iter, time_limit=left())
-    return {**rep, "lattice": first} if first is not None else rep
+    else:
+        first = None
+        if surface is not None and _folded(sub.points, sub_hexes(sub.cells, p)).any():
+            # folds of the node lattice first, wall nodes sliding (a folded wall)
+            first = untangle_linear(sub, layers, max_iter, surface=surface, time_limit=0.5 * left(),
+                                    pinned=pinned)
+        rep = untangle_curved(sub, layers, max_iter, time_limit=left(), pinned=pinned)
+        if first is not None:
+            rep = {**rep, "lattice": first}
+    mesh.points[used] = sub.points
+    return {**rep, "cells": cid, "undo": undo, "seconds": time.perf_counter() - t0}
+
+
+def _submesh(mesh: HexMesh, cid: np.ndarray) -> tuple[HexMesh, np.ndarray, np.ndarray]:
+    """The cells cid of `mesh` as a mesh of their own: (sub-mesh with local node numbers, its
+    nodes' global ids (k,), (k,) bool pinned: nodes shared with cells outside cid). The boundary
+    quads kept are those whose nodes are all in the sub-mesh."""
+    N = mesh.n_points
+    inside = np.zeros(N, dtype=bool)
+    C = mesh.cells[cid]
+    inside[C.ravel()] = True
+    used = np.flatnonzero(inside)
+    # nodes of the cells touching the sub-mesh from outside (corner adjacency: conforming cells
+    # that share a node share a corner of the entity holding it)
+    ring = _element_neighbourhood(mesh.cells, _mask(mesh.n_cells, cid), 1, N, int(mesh.order))
+    ring[cid] = False
+    outside = np.zeros(N, dtype=bool)
+    outside[mesh.cells[ring].ravel()] = True
+    bsel = np.flatnonzero(inside[mesh.bfaces[:, 0]])
+    bsel = bsel[inside[mesh.bfaces[bsel]].all(axis=1)]
+    dt = np.int32 if used.size < 2**31 else np.int64
+    sub = HexMesh(points=mesh.points[used], cells=np.searchsorted(used, C).astype(dt), order=mesh.order,
+                  cell_block=mesh.cell_block[cid], bfaces=np.searchsorted(used, mesh.bfaces[bsel]).astype(dt),
+                  bface_tag=mesh.bface_tag[bsel], tag_names=mesh.tag_names)
+    return sub, used, outside[used]
+
+
+def sampled_validity(mesh: HexMesh, cells: np.ndarray | None = None,
+                     gauss: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(scaled Jacobian, Jacobian ratio min det J / max |det J|), each (k,), of the elements
+    `cells` (all by default) from one pass over their nodes; curved elements' scaled Jacobian is
+    also sampled at Gauss points when `gauss` (default: meshes of fewer than 2M cell-node
+    entries, as pipeline.mesh_validity does). sj <= 0 (or NaN) is a sampled fold."""
+    from vesselhex.quality import _ratio, jacobian_extremes, scaled_jacobian
+
+    p = int(mesh.order)
+    conn = mesh.cells if cells is None else mesh.cells[cells]
+    sj, dmin, dmax = jacobian_extremes((mesh.points, conn, p))
+    if p == 1:  # Verdict's linear scaled Jacobian (corners and the centre), as quality reports it
+        sj = scaled_jacobian((mesh.points, conn, 1))
+    if gauss is None:
+        gauss = mesh.cells.size < 2_000_000
+    if p > 1 and gauss:
+        sj = np.minimum(sj, jacobian_extremes((mesh.points, conn, p), "gauss")[0])
+    return sj, _ratio(dmin, dmax)
+
+
+def _mask(n: int, idx: np.ndarray) -> np.ndarray:
+    out = np.zeros(n, dtype=bool)
+    out[idx] = True
+    return out
 
 
 def _folded(X: np.ndarray, H: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
@@ -105,10 +178,11 @@ def _folded(X: np.ndarray, H: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
 
 
 def _region(mesh: HexMesh, H_all: np.ndarray, seed: np.ndarray, layers: int,
-            slide: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            slide: bool = False, pinned: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sub-hexes of the seed grown by layers x order rings (mask), the nodes free to move in
-    them (in no sub-hex outside the region, and on no boundary face or, with `slide`, on wall
-    faces only: not on a cap or its rim), and which of those are wall nodes (mask over free)."""
+    them (in no sub-hex outside the region, not pinned (mask over nodes), and on no boundary face
+    or, with `slide`, on wall faces only: not on a cap or its rim), and which of those are wall
+    nodes (mask over free)."""
     p = int(mesh.order)
     N = mesh.points.shape[0]
     node_in = np.zeros(N, dtype=bool)
@@ -123,7 +197,7 @@ def _region(mesh: HexMesh, H_all: np.ndarray, seed: np.ndarray, layers: int,
     if slide:
         fixed[:] = False
         fixed[mesh.bfaces[mesh.bface_tag != 1].ravel()] = True  # caps and their rims stay
-    outside = np.zeros(N, dtype=bool)
+    outside = np.zeros(N, dtype=bool) if pinned is None else pinned.copy()
     outside[H_all[~in_h].ravel()] = True
     free = np.flatnonzero(node_in & ~fixed & ~outside)
     return in_h, free, boundary[free]
@@ -198,10 +272,10 @@ def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=Non
 
 
 def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface=None,
-                    time_limit: float = np.inf) -> dict:
+                    time_limit: float = np.inf, pinned: np.ndarray | None = None) -> dict:
     """Untangle the folded elements of `mesh` in place (mesh.points) through the linear
     sub-hexahedra of its node lattice (their 8 corner Jacobians). With `surface`, wall nodes of
-    the region may slide along it (caps and rims stay). Returns
+    the region may slide along it (caps and rims stay); pinned (N,) bool nodes never move. Returns
     {"before": folded sub-hexes, "after": folded sub-hexes, "moved": free nodes}."""
     H_all = sub_hexes(mesh.cells, int(mesh.order))
     X = mesh.points
@@ -209,7 +283,7 @@ def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface
     rep = {"before": int(bad.sum()), "after": int(bad.sum()), "moved": 0}
     if not bad.any():
         return rep
-    in_h, free, on_wall = _region(mesh, H_all, bad, layers, slide=surface is not None)
+    in_h, free, on_wall = _region(mesh, H_all, bad, layers, slide=surface is not None, pinned=pinned)
     if free.size == 0:
         return rep
 
@@ -413,8 +487,14 @@ class _Stop(Exception):
     """Raised inside the objective to end a minimisation (time out, or region certified)."""
 
 
-def _element_neighbourhood(cells: np.ndarray, seed: np.ndarray, layers: int, n_nodes: int) -> np.ndarray:
-    """(ne,) bool: the seed cells grown by `layers` layers of cells sharing a node."""
+def _element_neighbourhood(cells: np.ndarray, seed: np.ndarray, layers: int, n_nodes: int,
+                           p: int | None = None) -> np.ndarray:
+    """(ne,) bool: the seed cells grown by `layers` layers of cells sharing a node. With the
+    order p given, only the 8 corner nodes are looked at (conforming cells sharing any node share
+    a corner): a pass over 8 columns, not (p+1)^3."""
+    if p is not None and p > 1:
+        n = p + 1
+        cells = cells[:, [0, p, p * n, p * n + p, p * n * n, p * n * n + p, p * n * n + p * n, n**3 - 1]]
     in_el = seed.copy()
     for _ in range(layers):
         node_in = np.zeros(n_nodes, dtype=bool)
@@ -424,24 +504,26 @@ def _element_neighbourhood(cells: np.ndarray, seed: np.ndarray, layers: int, n_n
 
 
 def curved_validity(mesh: HexMesh, candidates: float = 0.3, depth: int = 3,
-                    ratio: np.ndarray | None = None) -> np.ndarray:
+                    ratio: np.ndarray | None = None, cells: np.ndarray | None = None) -> np.ndarray:
     """(ne,) lower bound of det J per element on [0, 1]^3 (Bezier bounds, adaptive), computed only
     for the candidate cells whose nodal Jacobian ratio (`ratio`, computed if not given) is below
     `candidates`; +inf elsewhere. bound <= 0 marks an element that is (or could not be proven not
-    to be) folded."""
+    to be) folded. With `cells` (k,) element indices, only those are looked at and the result
+    is (k,) (ratio, if given, is then (k,) too)."""
     from vesselhex.quality import jacobian_ratio
 
     p = int(mesh.order)
-    out = np.full(mesh.n_cells, np.inf)
-    cand = np.flatnonzero((jacobian_ratio(mesh) if ratio is None else ratio) < candidates)
+    conn = mesh.cells if cells is None else mesh.cells[cells]
+    out = np.full(conn.shape[0], np.inf)
+    cand = np.flatnonzero((jacobian_ratio((mesh.points, conn, p)) if ratio is None else ratio) < candidates)
     for s in range(0, cand.size, 4096):
         c = cand[s:s + 4096]
-        out[c] = det_bounds(element_nodes(mesh.points, mesh.cells[c], p), p, depth)[0]
+        out[c] = det_bounds(element_nodes(mesh.points, conn[c], p), p, depth)[0]
     return out
 
 
 def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
-                    depth: int = 3, check_every: int = 25) -> dict:
+                    depth: int = 3, check_every: int = 25, pinned: np.ndarray | None = None) -> dict:
     """Untangle the folded curved (p >= 2) elements of `mesh` in place (mesh.points).
 
     Folded cells (Bezier lower bound of det J <= 0, see curved_validity) are grown by `layers`
@@ -452,13 +534,15 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
     soon as every cell of it is certified; otherwise the best state found (fewest uncertified
     cells, then largest minimum bound) is kept. Stops after `time_limit` seconds.
     Returns {"before", "after": uncertified cells of the mesh, "moved": nodes moved, "region":
-    cells in the region, "seconds"}."""
+    cells in the region, "seconds"}. Nodes `pinned` (N,) bool never move. The final
+    certification of the mesh is inside time_limit (as long as the first one took)."""
     t0 = time.perf_counter()
-    deadline = t0 + time_limit
     p = int(mesh.order)
     X = mesh.points
     N = X.shape[0]
-    bad = curved_validity(mesh, depth=depth) <= 0
+    bound0 = curved_validity(mesh, depth=depth)
+    bad = bound0 <= 0
+    deadline = t0 + time_limit - (time.perf_counter() - t0)  # room for the certification after
     rep = {"before": int(bad.sum()), "after": int(bad.sum()), "moved": 0, "region": 0, "seconds": 0.0}
     if not bad.any():
         rep["seconds"] = time.perf_counter() - t0
@@ -468,6 +552,8 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
     fixed = np.zeros(N, dtype=bool)
     fixed[mesh.bfaces.ravel()] = True
     fixed[mesh.cells[~region].ravel()] = True
+    if pinned is not None:
+        fixed |= pinned
     used = np.unique(C)
     loc = np.full(N, -1, dtype=np.int64)
     loc[used] = np.arange(used.size)
@@ -517,7 +603,9 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
         if qy[0] == 0 or time.perf_counter() > deadline:
             break
     X[used[free]] = best[free] * scale + origin  # only free nodes: fixed ones keep their exact bits
-    rep["after"] = int(np.count_nonzero(curved_validity(mesh, depth=depth) <= 0))
+    inner = np.flatnonzero(region)  # the only cells whose nodes moved
+    bound0[inner] = curved_validity(mesh, depth=depth, cells=inner)
+    rep["after"] = int(np.count_nonzero(bound0 <= 0))
     rep["moved"] = int(np.count_nonzero(np.any(best[free] != X0[free], axis=1)))
     rep["seconds"] = time.perf_counter() - t0
     return rep
