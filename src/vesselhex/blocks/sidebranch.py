@@ -35,6 +35,7 @@ ONWARD_ANGLE = 0.0     # deg, smallest angle between the side branch and either 
                        # through the junction (a branch running on from one parent is a Y, not a T)
 RIM_FACTOR = 1.3       # rim half-width around the parent: asin(RIM_FACTOR r_b / r_p)
 RIM_ANGLES = (12.0, 60.0)  # deg, clamp of that half-angle
+SHARED_AT = "lowest"   # where two openings' shared section stands: "lowest" wall between them, or "middle"
 SHARED_RIM = "mean"     # rim angle of a section shared by two openings: "max" or "mean"
 HERMITE = 0.0          # tangent length of the flare's sweep, x the disk-to-section distance (0: straight)
 MID_SHIFT = 0.0        # the mid section moves this fraction of the way to below the first section
@@ -133,7 +134,7 @@ def _clean(ratio: np.ndarray, clean_ratio: float) -> np.ndarray:
     return np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1) <= np.log(clean_ratio)
 
 
-def _rim_flat(surface, centre, normal, radius, u, alpha, tol) -> np.ndarray:
+def _rim_flat(surface, centre, normal, radius, u, alpha, tol, with_centre: bool = True) -> np.ndarray:
     """(k,) whether the wall along rays at 0, +-alpha from u (projected into each section plane)
     is within tol of the section's own radius (median of the rays facing away from u)."""
     from vesselhex.blocks.build import _rays
@@ -147,7 +148,8 @@ def _rim_flat(surface, centre, normal, radius, u, alpha, tol) -> np.ndarray:
     t, hit = _rays(surface, np.repeat(centre, n, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * radius, n))
     t = np.where(hit, t, np.inf).reshape(-1, n)
     ref = np.median(t[:, 3:], axis=1)
-    return np.max(t[:, :3], axis=1) <= ref + tol
+    rim = t[:, :3] if with_centre else t[:, [0, 2]]
+    return np.max(rim, axis=1) <= ref + tol
 
 
 # ----------------------------------------------------------------------------- planning
@@ -270,12 +272,37 @@ def plan_attachments(sk, paths: list, surface, opt, exclude=frozenset()):
                 if a_raw + 0.1 * (a.r_b + b.r_b) >= b_raw:
                     drop.update((a.X, b.X))
                 elif a_hi + gap > b_lo:
-                    m = 0.5 * (a_raw + b_raw)
+                    m = _shared_section(surface, new_paths[c], P, R, deg, a, b, a_raw, b_raw)
                     a.off[2], b.off[0] = m - sa, m - sb
         if not drop:
             return Plan(paths=new_paths, degree=deg, atts=atts)
         cand = {X: v for X, v in cand.items() if X not in drop}
     return None
+
+
+def _shared_section(surface, chain, P, R, deg, a, b, s_lo: float, s_hi: float) -> float:
+    """Arc length between two neighbouring openings' footprints (s_lo < s_hi) of the section they
+    share: where the wall between them is lowest (rays at 0, +-alpha towards both side branches),
+    in the middle half of the gap when SHARED_AT is "lowest", else the gap's midpoint."""
+    if SHARED_AT != "lowest":
+        return 0.5 * (s_lo + s_hi)
+    from vesselhex.blocks.build import Polyline, _branch_radii, _rays
+
+    ch = Polyline(P[chain], _branch_radii(R, chain, deg))
+    ts = s_lo + (s_hi - s_lo) * np.linspace(0.25, 0.75, 9)
+    c, rr, _ = ch.at(ts)
+    nrm = smooth_tangent(ch, ts, rr)
+    score = np.zeros(len(ts))
+    for att in (a, b):
+        w = att.u[None] - (nrm @ att.u)[:, None] * nrm
+        w /= np.linalg.norm(w, axis=1, keepdims=True)
+        v = np.cross(nrm, w)
+        ang = np.array([-att.alpha, 0.0, att.alpha, np.pi])
+        dirs = np.cos(ang)[None, :, None] * w[:, None] + np.sin(ang)[None, :, None] * v[:, None]
+        t, hit = _rays(surface, np.repeat(c, 4, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * rr, 4))
+        t = np.where(hit, t, 2.5 * np.repeat(rr, 4)).reshape(-1, 4)
+        score = np.maximum(score, (t[:, :3].max(axis=1) - t[:, 3]) / att.r_b)
+    return float(ts[int(np.argmin(score + 0.02 * np.abs(ts - 0.5 * (s_lo + s_hi)) / (s_hi - s_lo)))])
 
 
 def _arc_of(path: np.ndarray, P: np.ndarray, X: int) -> float:
