@@ -28,7 +28,13 @@ MAX_ORDER = 9  # gmsh's Lagrange hexahedra stop at order 9
 SURFACE_SUFFIXES = (".stl", ".obj", ".ply", ".vtp", ".vtk")
 UNTANGLE_SECONDS = 60.0  # time bound of the local untangling (large meshes, many folds)
 PROXY_N_EL = 2  # block variants are ranked on a linear mesh with this many elements per block edge
-FULL_TRIES = 2  # ... and at most this many are meshed at the requested order and resolution
+FULL_TRIES = 2  # ... and at most this many are meshed at the requested order and resolution,
+# the second only when the first folds, is small and the proxy ranking is not decisive: over
+# SynthAorta cases 1-10 at p=2 n_el=2 and cases 1, 2, 7 at p=3 n_el=4 the second full mesh had
+# fewer sampled folds once in 13 (case 3 p2n2: 13 vs 15, the same 15 not proven valid) and more
+# in 10, while at p=3 n_el=12 it costs as much again as the first (~10 s)
+SECOND_TRY_NODES = 2_000_000  # a second full mesh only below this many nodes of the first
+PROXY_DECISIVE = (2.0, 2)  # (factor, margin): second proxy folds > factor * first + margin is decisive
 DEFAULT_LEVEL = 0.25  # convolution iso-value: kernel support 1.5 radii, little blending between branches
 
 ProgressFn = Callable[[str, float], None]
@@ -129,7 +135,9 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     the mesh has invalid elements, and the best one is kept; folds left (sampled, or for curved
     meshes not certified by Bezier bounds of det J) are then untangled locally (mesh.untangle, any
     order), kept only if the mesh gets better.
-    Returns (blocks, mesh, info) with info {"variant": index, "tried": [(invalid, min SJ), ...]}."""
+    Returns (blocks, mesh, info) with info {"variant": index, "tried": [(invalid, min SJ), ...] at
+    full resolution, "proxy": [(invalid, min SJ, variant), ...] ranked, "untangled": report or None,
+    "uncertified": elements not proven valid}."""
     from vesselhex.errors import MeshingError
 
     timer = timer or Timer()
@@ -155,6 +163,8 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
             if bad == 0 and k == 0:
                 break
         ranked = [k for _, _, k in sorted(score)][:FULL_TRIES]
+        top = sorted(score)
+        decisive = len(top) >= 2 and top[1][0] > PROXY_DECISIVE[0] * top[0][0] + PROXY_DECISIVE[1]
     from vesselhex.mesh.untangle import curved_validity, sampled_validity, untangle
 
     for k in ranked:
@@ -174,10 +184,10 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
         tried.append((bad, qmin))
         if best is None or (bad, -qmin) < (best[0], -best[1]):
             best = (bad, qmin, k, blocks, mesh, sj, ratio)
-        if bad == 0 or len(tried) >= FULL_TRIES:
+        if bad == 0:
             break
-        if k == ranked[0] and decisive:
-            break  # the proxy ranked this one far ahead: a second full mesh would not be better
+        if decisive or mesh.n_points >= SECOND_TRY_NODES:
+            break  # the proxy ranked this one far ahead, or a second full mesh costs too much
     if best is None:
         raise last_error
     bad, qmin, k, blocks, mesh, sj, ratio = best

@@ -109,7 +109,9 @@ def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: fl
     else:
         first = None
         if surface is not None and _folded(sub.points, sub_hexes(sub.cells, p)).any():
-            # folds of the node lattice first, wall nodes sliding (a folded wall)
+            # folds of the node lattice first, wall nodes sliding (a folded wall). It may leave
+            # more elements unproven than before, but undoing it then was worse (SynthAorta
+            # case 7, p=2 n_el=2: 7 unproven at the end instead of 3)
             first = untangle_linear(sub, layers, max_iter, surface=surface, time_limit=0.5 * left(),
                                     pinned=pinned)
         rep = untangle_curved(sub, layers, max_iter, time_limit=left(), pinned=pinned)
@@ -535,14 +537,14 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
     cells, then largest minimum bound) is kept. Stops after `time_limit` seconds.
     Returns {"before", "after": uncertified cells of the mesh, "moved": nodes moved, "region":
     cells in the region, "seconds"}. Nodes `pinned` (N,) bool never move. The final
-    certification of the mesh is inside time_limit (as long as the first one took)."""
+    certification of the region is inside time_limit (it costs at most what one check of the
+    region does)."""
     t0 = time.perf_counter()
     p = int(mesh.order)
     X = mesh.points
     N = X.shape[0]
     bound0 = curved_validity(mesh, depth=depth)
     bad = bound0 <= 0
-    deadline = t0 + time_limit - (time.perf_counter() - t0)  # room for the certification after
     rep = {"before": int(bad.sum()), "after": int(bad.sum()), "moved": 0, "region": 0, "seconds": 0.0}
     if not bad.any():
         rep["seconds"] = time.perf_counter() - t0
@@ -578,7 +580,9 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
         b = det_bounds(element_nodes(Z, Cl, p), p, depth)[0]
         return int(np.count_nonzero(b <= 0)), float(b.min())
 
+    tq = time.perf_counter()
     best_q, best = quality(Y), Y.copy()
+    deadline = t0 + time_limit - (time.perf_counter() - tq)  # room for the certification after
     calls = [0]
     for delta_f in (0.1, 0.02, 0.003):
         delta = delta_f * typical
