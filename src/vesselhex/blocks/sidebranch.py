@@ -1,22 +1,28 @@
 """Side branches attached to a through-going parent by a flaring block layer ("T-attachment").
 
-At a bifurcation whose two thickest branches continue each other (the parent bends by less than
-~60 deg) and whose third branch is thin (radius <= BlockOptions.attach x the parent's), the three
-half-tubes are replaced by:
-- the parent meshed straight through the junction as one branch; three of its sections are forced:
-  `mid` where the side branch's axis leaves the parent's tube (the opening's centre), `lo` and `hi`
-  before / after the opening (the first clean sections, beyond the side branch's footprint). The
-  section `mid`'s template is turned so that a mid-edge wall node k points at the side branch;
-  wall nodes k-1, k+1 of the three sections are cast at +-alpha from k, alpha ~ asin(1.3 r_b / r_p),
-  so that the 2 x 2 patch of wall quads around node k of `mid` is the opening's rim;
+At a bifurcation whose two thickest branches continue each other (angle >= PARENT_ANGLE between
+them) and whose third branch is thin (radius <= BlockOptions.attach x the parent's, leaving at
+>= SIDE_ANGLE from the parent's axis), the three half-tubes are replaced by:
+- the parent meshed straight through the junction as one branch (a "chain"); three of its sections
+  are forced: `mid` where the side branch's axis leaves the parent's tube (the opening's centre),
+  `lo` and `hi` before / after the opening: the first sections beyond the raw footprint
+  r_b / sin(theta) that are clean and whose rim stands at the fillet's foot. `mid`'s template is
+  turned so that a mid-edge wall node k points at the side branch; wall nodes k-1, k+1 of the three
+  sections are cast at +-alpha from k, alpha = asin(1.3 r_b / r_p) clamped to [12, 60] deg (their
+  inner corner nodes follow halfway), so that the 2 x 2 patch of wall quads around node k of `mid`
+  is the opening's rim;
 - the 4 parent ring blocks under that patch are pillowed: 4 shrunken blocks and 12 pillow blocks
   (8 on the sides, 4 at the bottom) whose outer faces are the region's own (the rest of the parent
   is unchanged) and whose top is a 12-quad O-grid disk inside the opening, its perimeter the rim,
-  its centre (node k of `mid`, moved onto the parent's virtual wall) no longer a wall vertex;
-- a flare of 12 blocks joining that disk to the side branch's first clean section, which stands
-  just outside the parent's tube.
-Two side branches one after the other share the section between their patches (or keep plain
-layers between them); side branches whose footprints overlap keep the half-tube construction.
+  its centre (node k of `mid`, moved onto the parent's virtual wall) no longer a wall vertex. The
+  disk sinks below the wall (DISK_SLOPE at the rim): the wall is smooth across the rim, and a disk
+  lying on it would give the flare's ring blocks a flat angle there;
+- a flare of FLARE_LAYERS x 12 blocks joining the disk to the side branch's first section (clean,
+  FLARE_GAP r_b outside the parent's tube; an inclined branch's leans towards the parent); the
+  intermediate rings' wall nodes are cast onto the fillet.
+Two side branches one after the other share the section between their patches (where the wall
+between them is lowest) or keep plain layers between them; side branches whose footprints overlap,
+or whose blocks come out folded (build_blocks checks), keep the half-tube construction.
 Coordinates: (a, b, c) lattice of the pillowed region, a along the parent (lo, mid, hi), b around
 it (wall nodes k-1, k, k+1), c = 0 at the inner nodes, 1 at the wall.
 """
@@ -31,14 +37,10 @@ from vesselhex.blocks.frames import any_perpendicular
 
 PARENT_ANGLE = 120.0   # deg, smallest angle between the two parent branches
 SIDE_ANGLE = 25.0      # deg, smallest angle between the side branch and the parent's axis
-ONWARD_ANGLE = 0.0     # deg, smallest angle between the side branch and either parent branch continued
-                       # through the junction (a branch running on from one parent is a Y, not a T)
 RIM_FACTOR = 1.3       # rim half-width around the parent: asin(RIM_FACTOR r_b / r_p)
 RIM_ANGLES = (12.0, 60.0)  # deg, clamp of that half-angle
 SHARED_AT = "lowest"   # where two openings' shared section stands: "lowest" wall between them, or "middle"
 SHARED_RIM = "mean"     # rim angle of a section shared by two openings: "max" or "mean"
-HERMITE = 0.0          # tangent length of the flare's sweep, x the disk-to-section distance (0: straight)
-MID_SHIFT = 0.0        # the mid section moves this fraction of the way to below the first section
 BUMP = 0.15            # the rim stands at most this far (x r_b) above the parent's wall
 FLARE_GAP = 0.3        # side branch section's lowest point this far (x r_b) outside the parent's tube
 SHRINK = 0.7           # (a, b) extent of the shrunken region, fraction of the patch's
@@ -46,7 +48,8 @@ LIFT = 0.5             # bottom pillow thickness, fraction of the parent's ring 
 N_RAYS = 16            # rays of the clean-section test
 FLARE_LAYERS = 3       # block layers of the flare
 TILT = 0.5             # the first section leans by this fraction of the branch's inclination
-DISK_SLOPE = 65.0      # deg, the disk's ring quads dip below the parent's wall at the rim by this angle
+DISK_SLOPE = 65.0      # deg, the disk's ring quads dip below the parent's wall at the rim by this angle,
+DEPTH_CAP = 0.5        # ... sinking at most this fraction of the way down to the inner nodes
 
 
 @dataclass
@@ -187,8 +190,6 @@ def _candidates(sk, paths, opt) -> dict:
         axis = u[par[1]] - u[par[0]]
         axis /= np.linalg.norm(axis)
         if abs(float(u[k] @ axis)) > np.cos(np.radians(SIDE_ANGLE)):
-            continue
-        if max(float(-u[k] @ u[q]) for q in par) > np.cos(np.radians(ONWARD_ANGLE)):
             continue
         out[int(X)] = (slots[par[0]], slots[par[1]], slots[k])
     return out
@@ -380,11 +381,7 @@ def _layout(surface, P, R, deg, chain, side, X, opt, Polyline, _branch_radii):
     if not len(good):
         return None
     t_flare = float(min(tc[good[0]] + 0.1 * r_b, cap))
-    # a leaning branch's first section stands off the opening's centre: the disk's centre follows
-    _, s_f = _dist_to_polyline(sd.at(np.array([t_flare]))[0], ch.p)
-    lo_, hi_ = off[0] + sX, off[1] + sX
-    s_mid = float(np.clip(s0 + MID_SHIFT * (s_f[0] - s0), lo_ + 0.3 * (hi_ - lo_), hi_ - 0.3 * (hi_ - lo_)))
-    return Attachment(X=int(X), u=u, r_b=r_b, r_p=r_p, off=np.array([off[0], s_mid - sX, off[1]]),
+    return Attachment(X=int(X), u=u, r_b=r_b, r_p=r_p, off=np.array([off[0], s0 - sX, off[1]]),
                       raw=(s0 - foot - sX, s0 + foot - sX), t_flare=t_flare, alpha=np.radians(alpha))
 
 
@@ -621,7 +618,7 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
             tb = np.einsum("ij,ijk->k", W, top)
             bb = np.einsum("ij,ijk->k", W, bot)
             inward = bb - tb
-            tb = tb + min(depth, 0.5 * np.linalg.norm(inward)) * inward / np.linalg.norm(inward)
+            tb = tb + min(depth, DEPTH_CAP * np.linalg.norm(inward)) * inward / np.linalg.norm(inward)
             S_pos[ia, ib, 0] = bb + LIFT * (tb - bb)
             S_pos[ia, ib, 1] = tb
     S = np.empty((3, 3, 2), dtype=np.int64)
@@ -696,14 +693,10 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
     D_pos = np.array([pos_of[int(i)] for i in disk])
     B_pos = allv[sec_nodes]
     rings = [disk]
-    # rings on a Hermite sweep: leaving the disk along the parent's outward normal, arriving at the
-    # section along the branch (a leaning branch's flare bends instead of shearing)
-    n_d = top[1, 1] - bot[1, 1]
-    n_d /= np.linalg.norm(n_d)
-    Lh = HERMITE * np.linalg.norm(B_pos[T.inner_id(0, 0)] - D_pos[T.inner_id(0, 0)])
+    # rings between disk and section (smoothstep: thinner layers at both ends)
     for f in np.arange(1, FLARE_LAYERS) / FLARE_LAYERS:
-        h00, h10, h01, h11 = 2 * f**3 - 3 * f**2 + 1, f**3 - 2 * f**2 + f, -2 * f**3 + 3 * f**2, f**3 - f**2
-        X = h00 * D_pos + h01 * B_pos + Lh * (h10 * n_d + h11 * side_out)[None]
+        g = 3 * f**2 - 2 * f**3
+        X = (1 - g) * D_pos + g * B_pos
         c = X[T.inner_id(0, 0)]
         d = X[9:] - c
         L = np.linalg.norm(d, axis=1)
