@@ -206,3 +206,23 @@ def test_untangle_time_bound_covers_the_whole_stage():
     dt = __import__("time").perf_counter() - t
     assert rep["before"] > 10
     assert dt < 2.0 and rep["seconds"] < 2.0, dt
+
+
+def test_one_blas_thread_sets_and_restores_openblas_threads():
+    import ctypes
+
+    import scipy.optimize  # noqa: F401 (loads scipy's OpenBLAS)
+
+    from vesselhex.mesh.untangle import one_blas_thread
+
+    with open("/proc/self/maps") as fh:
+        paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln.split()[-1]})
+    gets = [getattr(ctypes.CDLL(p), n) for p in paths
+            for n in ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads")
+            if hasattr(ctypes.CDLL(p), n)]
+    if not gets:
+        pytest.skip("no OpenBLAS loaded")
+    before = [g() for g in gets]
+    with one_blas_thread():
+        assert [g() for g in gets] == [1] * len(gets)
+    assert [g() for g in gets] == before

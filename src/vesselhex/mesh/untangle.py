@@ -13,7 +13,9 @@ elements outside the region, do not move.
 """
 from __future__ import annotations
 
+import ctypes
 import time
+from contextlib import contextmanager
 
 import numpy as np
 from scipy.optimize import minimize
@@ -72,13 +74,48 @@ def _energy(X, H, delta):
     return float(E.sum()), G
 
 
+@contextmanager
+def one_blas_thread():
+    """Run the block with OpenBLAS on one thread (restored after). L-BFGS-B's vector operations
+    are small: on the shared 2-core machine OpenBLAS's threads spun in them for 60% of the
+    untangling time (SynthAorta case 1, p=3 n_el=4: 93 energy evaluations in 40 s, 481 with one
+    thread). Finds the loaded OpenBLAS libraries through /proc/self/maps (Linux); elsewhere, or
+    without them, it does nothing."""
+    restore = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln.split()[-1]}
+    except OSError:
+        paths = set()
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("64_", ""):
+            for prefix in ("scipy_openblas", "openblas"):
+                get, put = (getattr(lib, f"{prefix}_{w}_num_threads{suffix}", None) for w in ("get", "set"))
+                if get is not None and put is not None:
+                    restore.append((put, int(get())))
+                    put(1)
+                    break
+            else:
+                continue
+            break
+    try:
+        yield
+    finally:
+        for put, n in restore:
+            put(n)
+
+
 def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
              surface=None, seed: np.ndarray | None = None) -> dict:
     """Untangle the folded elements of `mesh` in place (mesh.points): linear meshes through
     the corner form (untangle_linear: first with the wall fixed, then, where folds remain and a
     surface is given, with wall nodes sliding along it), curved ones through their true Jacobian
     (untangle_curved, after the node lattice where it folds); all of it, setup and certification
-    included, within about time_limit seconds.
+    included, within about time_limit seconds (OpenBLAS on one thread meanwhile: one_blas_thread).
 
     seed: (ne,) bool, the elements to repair (folded or not proven valid); computed when not
     given (corner Jacobians for p = 1, Bezier bounds for p >= 2: a pass over the whole mesh).
@@ -88,6 +125,13 @@ def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: fl
     elements, all of which are in the seed) with "cells": (k,) the sub-mesh's elements (the only
     ones whose geometry can have changed), "undo": (node ids, their positions before) and
     "seconds"."""
+    with one_blas_thread():
+        return _untangle(mesh, layers, max_iter, time_limit, surface, seed)
+
+
+def _untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
+              surface=None, seed: np.ndarray | None = None) -> dict:
+    """untangle without the BLAS thread setting."""
     t0 = time.perf_counter()
     left = lambda: max(0.0, time_limit - (time.perf_counter() - t0))  # noqa: E731
     p = int(mesh.order)
