@@ -152,12 +152,14 @@ def _untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: f
             rep = {**slid, "before": rep["before"], "slid": True}
     else:
         first = None
-        if surface is not None and _folded(sub.points, sub_hexes(sub.cells, p)).any():
+        if surface is not None:
             # folds of the node lattice first, wall nodes sliding (a folded wall). It may leave
             # more elements unproven than before, but undoing it then was worse (SynthAorta
             # case 7, p=2 n_el=2: 7 unproven at the end instead of 3)
             first = untangle_linear(sub, layers, max_iter, surface=surface, time_limit=0.5 * left(),
                                     pinned=pinned)
+            if first["before"] == 0:
+                first = None
         rep = untangle_curved(sub, layers, max_iter, time_limit=left(), pinned=pinned)
         if first is not None:
             rep = {**rep, "lattice": first}
@@ -277,6 +279,8 @@ def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=Non
     w = np.zeros(fl.size, dtype=bool) if on_wall is None or surface is None else np.asarray(on_wall)
     fi, fw = fl[~w], fl[w]
     for delta_f in deltas:
+        if time.perf_counter() > deadline:
+            break
         delta = delta_f * typical
         base = Xl[fw].copy()
         if fw.size:
@@ -339,7 +343,8 @@ def untangle_linear(mesh: HexMesh, layers: int = 2, max_iter: int = 300, surface
 
     X[free] = _optimise_region(X, H_all, in_h, free, (0.1, 0.02, 0.003), max_iter, fewer_folds, on_wall, surface,
                                time_limit=time_limit)
-    rep["after"] = int(_folded(X, H_all).sum())
+    bad[in_h] = _folded(X, H_all[in_h])  # the only sub-hexes whose nodes moved
+    rep["after"] = int(bad.sum())
     rep["moved"] = int(free.size)
     return rep
 
@@ -629,6 +634,8 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
     deadline = t0 + time_limit - (time.perf_counter() - tq)  # room for the certification after
     calls = [0]
     for delta_f in (0.1, 0.02, 0.003):
+        if time.perf_counter() > deadline:
+            break
         delta = delta_f * typical
 
         def f(z):
