@@ -209,20 +209,17 @@ def test_untangle_time_bound_covers_the_whole_stage():
 
 
 def test_one_blas_thread_sets_and_restores_openblas_threads():
-    import ctypes
-
     import scipy.optimize  # noqa: F401 (loads scipy's OpenBLAS)
+    from threadpoolctl import threadpool_info
 
     from vesselhex.mesh.untangle import one_blas_thread
 
-    with open("/proc/self/maps") as fh:
-        paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln.split()[-1]})
-    gets = [getattr(ctypes.CDLL(p), n) for p in paths
-            for n in ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads")
-            if hasattr(ctypes.CDLL(p), n)]
-    if not gets:
-        pytest.skip("no OpenBLAS loaded")
-    before = [g() for g in gets]
+    def blas():
+        return [d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"]
+
+    before = blas()
+    if not before:
+        pytest.skip("no BLAS library loaded")
     with one_blas_thread():
-        assert [g() for g in gets] == [1] * len(gets)
-    assert [g() for g in gets] == before
+        assert blas() == [1] * len(before)
+    assert blas() == before

@@ -13,12 +13,11 @@ elements outside the region, do not move.
 """
 from __future__ import annotations
 
-import ctypes
 import time
-from contextlib import contextmanager
 
 import numpy as np
 from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
 from vesselhex.mesh.hexmesh import HexMesh
 
@@ -74,39 +73,12 @@ def _energy(X, H, delta):
     return float(E.sum()), G
 
 
-@contextmanager
 def one_blas_thread():
-    """Run the block with OpenBLAS on one thread (restored after). L-BFGS-B's vector operations
-    are small: on the shared 2-core machine OpenBLAS's threads spun in them for 60% of the
+    """Context manager: BLAS on one thread (restored after). L-BFGS-B's vector operations are
+    small: on the shared 2-core machine OpenBLAS's threads spun in them for 60% of the
     untangling time (SynthAorta case 1, p=3 n_el=4: 93 energy evaluations in 40 s, 481 with one
-    thread). Finds the loaded OpenBLAS libraries through /proc/self/maps (Linux); elsewhere, or
-    without them, it does nothing."""
-    restore = []
-    try:
-        with open("/proc/self/maps") as fh:
-            paths = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln.split()[-1]}
-    except OSError:
-        paths = set()
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for suffix in ("64_", ""):
-            for prefix in ("scipy_openblas", "openblas"):
-                get, put = (getattr(lib, f"{prefix}_{w}_num_threads{suffix}", None) for w in ("get", "set"))
-                if get is not None and put is not None:
-                    restore.append((put, int(get())))
-                    put(1)
-                    break
-            else:
-                continue
-            break
-    try:
-        yield
-    finally:
-        for put, n in restore:
-            put(n)
+    thread)."""
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
