@@ -27,7 +27,7 @@ def _hub_invalid(monkeypatch, min_share: float | None) -> int:
                             functools.partial(B._separate_footprints, min_share=min_share))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        blocks = B.build_blocks(sk, surface)
+        blocks = B.build_blocks(sk, surface, B.BlockOptions(attach=0.0))  # the half-tube hub itself
     # the merged hub of BCA + LCCA is the junction of degree 4 (48 blocks)
     ids, counts = np.unique(blocks.block_branch[blocks.block_branch < 0], return_counts=True)
     assert 48 in counts.tolist(), f"no merged degree-4 hub: junction block counts {counts.tolist()}"
@@ -61,7 +61,7 @@ def _lsa_junction(monkeypatch, directed: bool):
                         functools.partial(B._separate_footprints, directed=directed))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        blocks = B.build_blocks(sk, surface)
+        blocks = B.build_blocks(sk, surface, B.BlockOptions(attach=0.0))  # the half-tube hub itself
     H = blocks.hexes[blocks.block_branch < 0]
     V = blocks.vertices
     edge = np.linalg.norm(V[H[:, HEX_EDGES[:, 1]]] - V[H[:, HEX_EDGES[:, 0]]], axis=2).max()

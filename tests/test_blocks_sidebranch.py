@@ -84,7 +84,7 @@ def test_attached_side_branches_valid(tmp_path, key):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         bs = build_blocks(sk, surface, BlockOptions(attach=0.75))
-        plain = build_blocks(sk, surface, BlockOptions())
+        plain = build_blocks(sk, surface, BlockOptions(attach=0.0))
     n_side = len(CASES[key])
     # each side branch: 4 ring blocks replaced by 16 pillow/shrunken blocks and a 3-layer flare,
     # instead of a 36-block junction; the parent's sections run straight through
@@ -125,14 +125,17 @@ def test_attached_side_branches_valid(tmp_path, key):
     assert vol == pytest.approx(v_ref, rel=0.02), f"{key}: mesh volume {vol:.4g}, convolution surface {v_ref:.4g}"
 
 
-def test_attach_off_by_default_and_fallback():
-    """attach = 0 keeps the half-tube junction; a side branch as thick as its parent is not attached."""
+def test_attach_switch_and_fallback():
+    """attach = 0 keeps the half-tube junction (36 blocks); the default attaches; a side branch
+    nearly as thick as its parent is not attached."""
     sk = parent_with_sides([(0.0, 90.0, 0.5, 0.0)])
     surface = ConvolutionSurface(sk, level=0.25)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        off = build_blocks(sk, surface, BlockOptions())
+        off = build_blocks(sk, surface, BlockOptions(attach=0.0))
+        default = build_blocks(sk, surface)
         thick = parent_with_sides([(0.0, 90.0, 0.9, 0.0)])
         on_thick = build_blocks(thick, ConvolutionSurface(thick, level=0.25), BlockOptions(attach=0.75))
     assert (off.block_branch < 0).sum() == 36
+    assert (default.block_branch < 0).sum() == 16 + 12 * 3
     assert (on_thick.block_branch < 0).sum() == 36

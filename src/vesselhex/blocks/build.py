@@ -75,7 +75,7 @@ class BlockOptions:
     carina: float = 1.5
     side: float = 0.0
     side_depth: float = 1.2
-    attach: float = 0.0
+    attach: float = 0.75
     inlet: int | None = None
 
     def check(self) -> None:
