@@ -56,10 +56,12 @@ class BlockOptions:
                  side branch leaving a through-going parent) are centred off the parent's axis,
                  side_depth x the side branch's radius inside the parent's wall: the junction's
                  footprint along the parent is then set by the side branch (0 disables).
-    attach:      bifurcations whose two thickest branches continue each other and whose third is
-                 thinner than attach x their radius are built as a side branch on a parent meshed
-                 straight through (blocks/sidebranch.py: pillowed opening and a flaring layer);
-                 0 disables.
+    attach:      bifurcations whose two thickest branches continue each other (>= 120 deg apart)
+                 and whose third is thinner than attach x their radius are built as a side branch
+                 on a parent meshed straight through (blocks/sidebranch.py: pillowed opening and a
+                 flaring layer); those that overlap a neighbour or fold fall back to the half-tube
+                 junction. 0 disables. Attachment blocks have block_branch ids after the junctions'
+                 (-(n_junctions + 1 + i)).
     inlet:       skeleton point id of the inlet terminal (default: the terminal of largest radius,
                  or the one named "inlet" in the skeleton).
     """
