@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from vesselhex.blocks import checks
+from vesselhex.blocks import sidebranch as SB
 from vesselhex.blocks.build import BlockOptions, build_blocks
 from vesselhex.blocks.structure import FACE_INTERIOR
 from vesselhex.implicit.convolution import ConvolutionSurface
@@ -90,7 +91,7 @@ def test_attached_side_branches_valid(tmp_path, key):
     # instead of a 36-block junction; the parent's sections run straight through
     att_ids = np.unique(bs.block_branch[bs.block_branch < 0])
     assert len(att_ids) == n_side, f"{key}: {len(att_ids)} attachments built, expected {n_side}"
-    assert all((bs.block_branch == i).sum() == 16 + 12 * 3 for i in att_ids)
+    assert all((bs.block_branch == i).sum() == 16 + 12 * SB.FLARE_LAYERS for i in att_ids)
     assert bs.n_blocks != plain.n_blocks
 
     V, H = bs.vertices, bs.hexes
@@ -137,5 +138,5 @@ def test_attach_switch_and_fallback():
         thick = parent_with_sides([(0.0, 90.0, 0.9, 0.0)])
         on_thick = build_blocks(thick, ConvolutionSurface(thick, level=0.25), BlockOptions(attach=0.75))
     assert (off.block_branch < 0).sum() == 36
-    assert (default.block_branch < 0).sum() == 16 + 12 * 3
+    assert (default.block_branch < 0).sum() == 16 + 12 * SB.FLARE_LAYERS
     assert (on_thick.block_branch < 0).sum() == 36
