@@ -108,13 +108,15 @@ def block_variants(options: BlockOptions | None, n_junctions: int = 2) -> list[B
     """The block-structure variants tried in turn until the mesh is valid: the given options,
     then side-branch junctions centred the other way (off / on the parent's axis), then
     four-layer junction half-tubes, then (with two or more bifurcations) the other way of
-    handling close bifurcations."""
+    handling close bifurcations, and last the other junction type for side branches (half-tubes
+    instead of flared attachments, or the reverse)."""
     base = options or BlockOptions()
     out = [base,
            dataclasses.replace(base, side=0.0 if base.side > 0 else 0.6),
            dataclasses.replace(base, junction_layers=4 if base.junction_layers == 2 else 2)]
     if n_junctions >= 2:
         out.append(dataclasses.replace(base, merge=0.0 if base.merge > 0 else BlockOptions.merge))
+    out.append(dataclasses.replace(base, attach=0.0 if base.attach > 0 else BlockOptions.attach))
     return out
 
 
