@@ -50,6 +50,7 @@ FLARE_LAYERS = 3       # block layers of the flare
 TILT = 0.5             # the first section leans by this fraction of the branch's inclination
 DISK_SLOPE = 65.0      # deg, the disk's ring quads dip below the parent's wall at the rim by this angle,
 DEPTH_CAP = 0.5        # ... sinking at most this fraction of the way down to the inner nodes
+RING_PROFILE = "linear"  # flare rings between disk and section: "linear" (equal layers) or "smoothstep"
 
 
 @dataclass
@@ -693,9 +694,12 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
     D_pos = np.array([pos_of[int(i)] for i in disk])
     B_pos = allv[sec_nodes]
     rings = [disk]
-    # rings between disk and section (smoothstep: thinner layers at both ends)
+    # rings between disk and section, their wall nodes cast onto the wall from the ring's centre.
+    # Equal layers: the fillet's bend is shared by all of them (a smoothstep put half the flare's
+    # height, and most of the bend, into the middle layer, whose wall face then curved far inward
+    # of its straight edges and squeezed the wall elements; SynthAorta p1n4 folds 14 -> 7)
     for f in np.arange(1, FLARE_LAYERS) / FLARE_LAYERS:
-        g = 3 * f**2 - 2 * f**3
+        g = f if RING_PROFILE == "linear" else 3 * f**2 - 2 * f**3
         X = (1 - g) * D_pos + g * B_pos
         c = X[T.inner_id(0, 0)]
         d = X[9:] - c
