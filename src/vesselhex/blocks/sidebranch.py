@@ -48,8 +48,9 @@ LIFT = 0.5             # bottom pillow thickness, fraction of the parent's ring 
 N_RAYS = 16            # rays of the clean-section test
 FLARE_LAYERS = 3       # block layers of the flare
 TILT = 0.5             # the first section leans by this fraction of the branch's inclination
-DISK_SLOPE = 65.0      # deg, the disk's ring quads dip below the parent's wall at the rim by this angle,
-DEPTH_CAP = 0.5        # ... sinking at most this fraction of the way down to the inner nodes
+DISK_SLOPE = 75.0      # deg, the disk's ring quads dip below the parent's wall at the rim by this angle (swept
+                       # 55 / 65 / 75 over SynthAorta 1-10: a steeper dip opens the angle at a ridge rim),
+DEPTH_CAP = 0.6        # ... sinking at most this fraction of the way down to the inner nodes
 RING_PROFILE = "linear"  # flare rings between disk and section: "linear" (equal layers) or "smoothstep"
 
 
