@@ -120,19 +120,23 @@ SKELETONS = {
 
 
 # Known gap (issue "Healthy vessel trees from a skeleton" stays open): the SynthAorta arches carry
-# three supra-aortic branches whose openings on the arch overlap (junctions 12-17 mm apart on a
-# 13 mm aorta). Those bifurcations are merged into one junction hub, whose half-tubes between
-# neighbouring side branches fold once wall nodes are projected (or, for cases 5, 6 and 9, the
-# block builder cannot place them). The tests stay, measuring, until the hub construction is fixed.
-SYNTHAORTA_GAP = pytest.mark.xfail(reason="close supra-aortic branches: merged junction hub folds", strict=False)
+# three supra-aortic branches 12-17 mm apart on a 13 mm aorta, attached by flared side-branch
+# junctions. Cases 1, 4, 5, 6, 8 and 10 are valid at every (p, n_el) before any untangling, so they
+# must pass; the others keep 1-8 folded elements in the thinnest branch's flare next to a wider one,
+# which the (time-bounded, hence machine-dependent) untangling removes in most meshes but not all.
+# Those run, measuring, as non-strict xfails until the flare is fixed.
+SYNTHAORTA_VALID_AS_BUILT = {1, 4, 5, 6, 8, 10}
+SYNTHAORTA_GAP = pytest.mark.xfail(reason="thin side branch's flare next to a wider one folds", strict=False)
+
 
 # ---------------------------------------------------------------- 1. SynthAorta, every (p, n_el)
 @pytest.mark.shared_data
 @pytest.mark.slow
 @pytest.mark.parametrize("p", ORDERS)
 @pytest.mark.parametrize("case", SYNTH_CASES)
-@SYNTHAORTA_GAP
-def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, monkeypatch, case, p):
+def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, monkeypatch, request, case, p):
+    if case not in SYNTHAORTA_VALID_AS_BUILT:
+        request.applymarker(SYNTHAORTA_GAP)
     # the product's automatic path (block variants, then untangling), with the untangling bounded
     # to 10 s a mesh (default 60 s) so that the 90 meshes of the matrix fit in CI time
     monkeypatch.setattr(pipeline, "UNTANGLE_SECONDS", 10.0)
