@@ -39,6 +39,8 @@ PARENT_ANGLE = 120.0   # deg, smallest angle between the two parent branches
 SIDE_ANGLE = 25.0      # deg, smallest angle between the side branch and the parent's axis
 RIM_FACTOR = 1.3       # rim half-width around the parent: asin(RIM_FACTOR r_b / r_p)
 RIM_ANGLES = (12.0, 60.0)  # deg, clamp of that half-angle
+RIM_CORNER = 0.9       # the lo / hi sections' rim nodes at this fraction of alpha: rounds the patch's corners
+                       # (swept 0.7 / 0.8 / 0.9 / 1 over SynthAorta 1-10)
 SHARED_AT = "lowest"   # where two openings' shared section stands: "lowest" wall between them, or "middle"
 SHARED_RIM = "mean"     # rim angle of a section shared by two openings: "max" or "mean"
 BUMP = 0.15            # the rim stands at most this far (x r_b) above the parent's wall
@@ -550,8 +552,12 @@ def set_rims(surface, atts, sec_v, sec_pos, sec_e1, sec_e2, sec_rad, sec_nrm) ->
     # a section shared by two openings (same node k) takes the combination SHARED_RIM of their angles
     per_sec: dict = {}
     for a in atts:
-        for sec in a.secs:
-            per_sec.setdefault((int(sec), a.m_k), []).append(a.alpha)
+        for ia, sec in enumerate(a.secs):
+            # lo / hi: the patch's corners stand ~sqrt(2) further out than its edge midpoints; pulling
+            # them in rounds the rim towards the side branch's circular section (the flare's diagonal
+            # wall nodes otherwise move 30-37% inward over the first layer, against 2-25% for the others)
+            al = a.alpha if ia == 1 else max(RIM_CORNER * a.alpha, np.radians(RIM_ANGLES[0]))
+            per_sec.setdefault((int(sec), a.m_k), []).append(al)
     for a in atts:
         for sec in a.secs:
             base = T.WALL_ANGLES[a.m_k]
