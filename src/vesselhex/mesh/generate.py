@@ -520,6 +520,21 @@ def _harmonic(lat: np.ndarray, X: np.ndarray, nf: int, d: np.ndarray, maxiter: i
     return it
 
 
+@njit(cache=True, inline="always")
+def _row_times(indptr, indices, data, deg, v, i):  # pragma: no cover (compiled)
+    """Row i of (diag(deg) - W) v for the three columns of v."""
+    s0 = deg[i] * v[i, 0]
+    s1 = deg[i] * v[i, 1]
+    s2 = deg[i] * v[i, 2]
+    for k in range(indptr[i], indptr[i + 1]):
+        w = data[k]
+        j = indices[k]
+        s0 -= w * v[j, 0]
+        s1 -= w * v[j, 1]
+        s2 -= w * v[j, 2]
+    return s0, s1, s2
+
+
 @njit(parallel=True, cache=True)
 def _pcg(indptr, indices, data, deg, b, x, tol2, maxiter):  # pragma: no cover (compiled)
     """Jacobi-preconditioned conjugate gradients for (diag(deg) - W) x = b on the three columns
@@ -534,15 +549,7 @@ def _pcg(indptr, indices, data, deg, b, x, tol2, maxiter):  # pragma: no cover (
     rz0 = rz1 = rz2 = 0.0
     rr0 = rr1 = rr2 = 0.0
     for i in prange(n):
-        s0 = deg[i] * x[i, 0]
-        s1 = deg[i] * x[i, 1]
-        s2 = deg[i] * x[i, 2]
-        for k in range(indptr[i], indptr[i + 1]):
-            w = data[k]
-            j = indices[k]
-            s0 -= w * x[j, 0]
-            s1 -= w * x[j, 1]
-            s2 -= w * x[j, 2]
+        s0, s1, s2 = _row_times(indptr, indices, data, deg, x, i)
         e0 = b[i, 0] - s0
         e1 = b[i, 1] - s1
         e2 = b[i, 2] - s2
@@ -562,15 +569,7 @@ def _pcg(indptr, indices, data, deg, b, x, tol2, maxiter):  # pragma: no cover (
     while it < maxiter and not (rr0 <= tol2[0] and rr1 <= tol2[1] and rr2 <= tol2[2]):
         p0 = p1 = p2 = 0.0
         for i in prange(n):
-            s0 = deg[i] * q[i, 0]
-            s1 = deg[i] * q[i, 1]
-            s2 = deg[i] * q[i, 2]
-            for k in range(indptr[i], indptr[i + 1]):
-                w = data[k]
-                j = indices[k]
-                s0 -= w * q[j, 0]
-                s1 -= w * q[j, 1]
-                s2 -= w * q[j, 2]
+            s0, s1, s2 = _row_times(indptr, indices, data, deg, q, i)
             Aq[i, 0] = s0
             Aq[i, 1] = s1
             Aq[i, 2] = s2
