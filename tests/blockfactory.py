@@ -192,3 +192,22 @@ def cylinder_surface(radius: float):
         return Cylinder(np.zeros(3), np.array([0.0, 0.0, 1.0]), radius)
     except ImportError:
         return CylinderSurface(np.zeros(3), np.array([0.0, 0.0, 1.0]), radius)
+
+
+def assert_valid_conforming(blocks: BlockStructure, n_caps: int, label: str = "") -> None:
+    """The block-structure checks of ../shared/BLOCKS.md: positive corner Jacobians, every interior
+    face shared by exactly two blocks and every tagged face by one, wall + caps a closed surface
+    (Euler characteristic 2), and n_caps caps."""
+    from vesselhex.blocks import checks
+
+    V, H = blocks.vertices, blocks.hexes
+    cj = checks.corner_jacobians(V, H)
+    assert cj.min() > 0, f"{label}: {int((cj <= 0).any(axis=1).sum())} blocks with corner Jacobian <= 0 (min {cj.min():.3g})"
+    _, inv, counts = np.unique(checks.face_keys(H), axis=0, return_inverse=True, return_counts=True)
+    per_face = counts[inv.reshape(-1)].reshape(-1, 6)
+    assert counts.max() <= 2, f"{label}: a block face is shared by {counts.max()} blocks"
+    interior = blocks.face_tags == FACE_INTERIOR
+    assert np.all(per_face[interior] == 2), f"{label}: {int((per_face[interior] != 2).sum())} interior faces not shared by two blocks"
+    assert np.all(per_face[~interior] == 1), f"{label}: tagged boundary faces used twice"
+    assert checks.boundary_euler(H, blocks.face_tags) == 2, f"{label}: wall + caps not a closed surface"
+    assert len(blocks.cap_names) == n_caps, f"{label}: {len(blocks.cap_names)} caps, expected {n_caps}"

@@ -16,7 +16,7 @@ from conftest import data_path
 from vesselhex import quality as Q
 from vesselhex.blocks import checks
 from vesselhex.blocks.build import build_blocks
-from vesselhex.blocks.structure import FACE_INTERIOR, FACE_WALL
+from vesselhex.blocks.structure import FACE_WALL
 from vesselhex.errors import MeshingError
 from vesselhex.implicit.convolution import ConvolutionSurface
 from vesselhex.io.msh import write_msh
@@ -27,6 +27,7 @@ from vesselhex import pipeline
 from vesselhex.pipeline import build_and_mesh, DEFAULT_LEVEL, mesh_skeleton
 from vesselhex.skeleton import synthetic as S
 from vesselhex.skeleton.readers import read_skeleton
+from blockfactory import assert_valid_conforming
 from oracles import vtk_scaled_jacobian
 
 gmsh = pytest.importorskip("gmsh")
@@ -316,25 +317,14 @@ def test_bifurcation_family(gmsh_api, tmp_path, key):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         blocks, mesh, info = build_and_mesh(sk, surface, 2, 2)
-    V, H = blocks.vertices, blocks.hexes
-    cj = checks.corner_jacobians(V, H)
-    assert cj.min() > 0, f"{key}: {int((cj <= 0).any(axis=1).sum())} blocks with corner Jacobian <= 0 (min {cj.min():.3g})"
-    keys = checks.face_keys(H)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    per_face = counts[inv.reshape(-1)].reshape(-1, 6)
-    assert counts.max() <= 2, f"{key}: a block face is shared by {counts.max()} blocks"
-    interior = blocks.face_tags == FACE_INTERIOR
-    assert np.all(per_face[interior] == 2), f"{key}: {int((per_face[interior] != 2).sum())} interior faces not shared by two blocks"
-    assert np.all(per_face[~interior] == 1), f"{key}: tagged boundary faces used twice"
-    assert checks.boundary_euler(H, blocks.face_tags) == 2
-    assert len(blocks.cap_names) == 3
+    assert_valid_conforming(blocks, n_caps=3, label=key)
 
     path = tmp_path / f"{key}.msh"
     write_msh(path, mesh, binary=True)
     q = gmsh_min_det_jac(gmsh_api, path)
     print(f"{key}: block variant {info['variant']} of those tried {info['tried']}")
     v_mesh = gmsh_volume(gmsh_api, path, 2)
-    v_blocks = checks.block_volume(V, H)
+    v_blocks = checks.block_volume(blocks.vertices, blocks.hexes)
     f = polygon_factor(blocks)
     print(f"{key}: {blocks.n_blocks} blocks, volume blocks {v_blocks:.5g}, mesh {v_mesh:.5g}, "
           f"ratio {v_blocks / v_mesh:.4f} (inscribed polygon {f:.4f}); gmsh minDetJac min {q.min():.4g}")
