@@ -165,7 +165,6 @@ def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, monkeypatch, request, case
 # ---------------------------------------------------------------- 2. SynthAorta case 1 quality
 @pytest.mark.shared_data
 @pytest.mark.slow
-@SYNTHAORTA_GAP
 def test_synthaorta_case1_quality_p1_n8(monkeypatch):
     monkeypatch.setattr(pipeline, "UNTANGLE_SECONDS", 10.0)
     sk, surface, _ = surface_and_blocks("synth_1")
@@ -218,7 +217,7 @@ def wall_residuals(mesh, surface) -> np.ndarray:
 
 
 @pytest.mark.parametrize("key", ["bifurcation", "aortic_arch",
-                                 pytest.param("synth_1", marks=[pytest.mark.shared_data, SYNTHAORTA_GAP])])
+                                 pytest.param("synth_1", marks=pytest.mark.shared_data)])
 def test_wall_nodes_on_convolution_surface(key):
     sk, surface, _ = surface_and_blocks(key)
     with warnings.catch_warnings():
