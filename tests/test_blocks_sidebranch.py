@@ -140,3 +140,23 @@ def test_attach_switch_and_fallback():
     assert (off.block_branch < 0).sum() == 36
     assert (default.block_branch < 0).sum() == 16 + 12 * SB.FLARE_LAYERS
     assert (on_thick.block_branch < 0).sum() == 36
+
+
+@pytest.mark.parametrize("key", sorted(CASES))
+def test_flare_scaled_jacobian_lower_bound(key):
+    """The flare's worst linear element (p = 1, n_el = 4) stays well shaped on the synthetic parents
+    (measured 0.30-0.34 with the rounded rim corners; 0.28-0.40 before): a fold or a squeezed wall
+    block in the flare or under the opening drops it far below the bound."""
+    from vesselhex.quality import scaled_jacobian
+
+    sk = parent_with_sides(CASES[key])
+    surface = ConvolutionSurface(sk, level=0.25)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        bs = build_blocks(sk, surface, BlockOptions(attach=0.75))
+    mesh = generate_mesh(bs, surface, order=1, n_el=4)
+    sj = scaled_jacobian(mesh)
+    in_att = bs.block_branch[mesh.cell_block] < 0
+    assert in_att.any()
+    assert sj[in_att].min() >= 0.25, f"{key}: attachment min scaled Jacobian {sj[in_att].min():.3f}"
+    assert sj.min() > 0

@@ -39,8 +39,8 @@ PARENT_ANGLE = 120.0   # deg, smallest angle between the two parent branches
 SIDE_ANGLE = 25.0      # deg, smallest angle between the side branch and the parent's axis
 RIM_FACTOR = 1.3       # rim half-width around the parent: asin(RIM_FACTOR r_b / r_p)
 RIM_ANGLES = (12.0, 60.0)  # deg, clamp of that half-angle
-RIM_CORNER = 0.9       # the lo / hi sections' rim nodes at this fraction of alpha: rounds the patch's corners
-                       # (swept 0.7 / 0.8 / 0.9 / 1 over SynthAorta 1-10)
+RIM_CORNER = 0.85      # the lo / hi sections' rim nodes at this fraction of alpha: rounds the patch's corners
+                       # (swept 0.7 / 0.8 / 0.85 / 0.9 / 1 over SynthAorta 1-10)
 SHARED_AT = "lowest"   # where two openings' shared section stands: "lowest" wall between them, or "middle"
 SHARED_RIM = "mean"     # rim angle of a section shared by two openings: "max" or "mean"
 BUMP = 0.15            # the rim stands at most this far (x r_b) above the parent's wall
