@@ -12,10 +12,9 @@ import warnings
 import numpy as np
 import pytest
 
-from vesselhex.blocks import checks
+from blockfactory import assert_valid_conforming
 from vesselhex.blocks import sidebranch as SB
 from vesselhex.blocks.build import BlockOptions, build_blocks
-from vesselhex.blocks.structure import FACE_INTERIOR
 from vesselhex.implicit.convolution import ConvolutionSurface
 from vesselhex.io.msh import write_msh
 from vesselhex.mesh.generate import generate_mesh
@@ -95,16 +94,7 @@ def test_attached_side_branches_valid(tmp_path, key):
     assert bs.n_blocks != plain.n_blocks
 
     V, H = bs.vertices, bs.hexes
-    J = checks.corner_jacobians(V, H)
-    assert J.min() > 0, f"{key}: {int((J.min(axis=1) <= 0).sum())} blocks with a corner Jacobian <= 0"
-    keys = checks.face_keys(H)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    per_face = counts[inv.reshape(-1)].reshape(-1, 6)
-    interior = bs.face_tags == FACE_INTERIOR
-    assert counts.max() <= 2
-    assert np.all(per_face[interior] == 2) and np.all(per_face[~interior] == 1)
-    assert checks.boundary_euler(H, bs.face_tags) == 2
-    assert len(bs.cap_names) == 2 + n_side
+    assert_valid_conforming(bs, n_caps=2 + n_side, label=key)
     used = np.zeros(len(V), bool)
     used[H.ravel()] = True
     assert used.all(), "unused block vertices"
