@@ -24,8 +24,8 @@ import numpy as np
 from vesselhex.blocks import sidebranch as SB
 from vesselhex.blocks import template as T
 from vesselhex.blocks.checks import corner_jacobians, tag_faces
-from vesselhex.blocks.frames import (any_perpendicular, reduce_quarter, rotate_about, rotation_minimising,
-                                     signed_angle)
+from vesselhex.blocks.frames import (any_perpendicular, arclength, reduce_quarter, rotate_about,
+                                     rotation_minimising, signed_angle)
 from vesselhex.blocks.structure import BlockStructure
 from vesselhex.errors import MeshingError, OptionError
 from vesselhex.implicit.projection import ray_to_surface
@@ -110,11 +110,6 @@ class Polyline:
         pos = self.p[j] * (1 - w) + self.p[j + 1] * w
         rad = self.r[j] * (1 - w[:, 0]) + self.r[j + 1] * w[:, 0]
         return pos, rad, self.dir[j]
-
-
-def _arclength(pts: np.ndarray) -> np.ndarray:
-    """(k,) arc length at each vertex of the polyline pts (k, 3), from 0."""
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
 
 
 def branch_paths(sk: Skeleton) -> list[np.ndarray]:
@@ -267,7 +262,7 @@ def _hubs(sk: Skeleton, paths: list[np.ndarray], opt):
                 # first point of the branch outside the cluster
                 pre_len = prefixes[end]
                 seq = path if end == 0 else path[::-1]
-                s = _arclength(P[seq])
+                s = arclength(P[seq])
                 idx = int(np.searchsorted(s, pre_len + 1e-12 * (1 + pre_len)))
                 hub["out"].append(int(seq[min(idx, len(seq) - 1)]))
                 hub["branch_end"][k] = (nb, end)
@@ -289,7 +284,7 @@ def _hub_frame(P: np.ndarray, R: np.ndarray, paths: list, hub: dict) -> dict:
     for slot, (b, end) in hub["branch_end"].items():
         seq = paths[b] if end == 0 else paths[b][::-1]
         pts = P[seq]
-        s = _arclength(pts)
+        s = arclength(pts)
         first = float(np.linalg.norm(P[hub["out"][slot]] - X))
         target = max(hub["prefix"].get(slot, 0.0) + 2.5 * float(R[hub["out"][slot]]), first)
         target = min(target, s[-1])
@@ -420,7 +415,7 @@ def _offset_side_junctions(P, R, deg, paths, hubs, opt):
             if slot in side:
                 seq = path if end == 0 else path[::-1]
                 pre = hub["prefix"].get(slot, 0.0)
-                s_ = _arclength(P[seq])
+                s_ = arclength(P[seq])
                 j0 = int(np.searchsorted(s_, pre * (1 + 1e-9) + 1e-12))
                 rest = seq[max(j0, 1):]
                 rk = float(R[hub["out"][slot]])
@@ -551,7 +546,7 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
             if pre <= 0:
                 continue
             pts = P[paths[b]] if end == 0 else P[paths[b]][::-1]
-            s_ = _arclength(pts)
+            s_ = arclength(pts)
             k = int(np.searchsorted(s_, pre * (1 + 1e-9)))
             if k < len(s_):
                 r = radii[b] if end == 0 else radii[b][::-1]

@@ -1,7 +1,12 @@
-"""Reference directions carried along a branch with minimal twist."""
+"""Reference directions carried along a branch with minimal twist, and polyline arc length."""
 from __future__ import annotations
 
 import numpy as np
+
+
+def arclength(pts: np.ndarray) -> np.ndarray:
+    """(k,) arc length at each vertex of the polyline pts (k, 3), from 0."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
 
 
 def any_perpendicular(n: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vesselhex.blocks import template as T
-from vesselhex.blocks.frames import any_perpendicular
+from vesselhex.blocks.frames import any_perpendicular, arclength
 
 PARENT_ANGLE = 120.0   # deg, smallest angle between the two parent branches
 SIDE_ANGLE = 25.0      # deg, smallest angle between the side branch and the parent's axis
@@ -106,7 +106,7 @@ def _dist_to_polyline(x: np.ndarray, P: np.ndarray):
     q = a[None] + t[..., None] * e[None]
     d = np.linalg.norm(x[:, None] - q, axis=2)
     j = np.argmin(d, axis=1)
-    s = np.concatenate([[0.0], np.cumsum(np.sqrt(L2))])
+    s = arclength(P)
     n = np.arange(len(x))
     return d[n, j], s[j] + t[n, j] * np.sqrt(L2[j])
 
@@ -161,7 +161,7 @@ def _rim_flat(surface, centre, normal, radius, u, alpha, tol, with_centre: bool 
 
 # ----------------------------------------------------------------------------- planning
 def _branch_dir(pts: np.ndarray, dist: float) -> np.ndarray:
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    s = arclength(pts)
     target = min(dist, s[-1])
     j = int(np.clip(np.searchsorted(s, target) - 1, 0, len(s) - 2))
     w = (target - s[j]) / max(s[j + 1] - s[j], 1e-300)
@@ -312,7 +312,7 @@ def _shared_section(surface, chain, P, R, deg, a, b, s_lo: float, s_hi: float) -
 
 def _arc_of(path: np.ndarray, P: np.ndarray, X: int) -> float:
     i = int(np.flatnonzero(path == X)[0])
-    return float(np.linalg.norm(np.diff(P[path[: i + 1]], axis=0), axis=1).sum())
+    return float(arclength(P[path[: i + 1]])[-1])
 
 
 def _layout(surface, P, R, deg, chain, side, X, opt, Polyline, _branch_radii):
