@@ -122,12 +122,15 @@ def block_variants(options: BlockOptions | None, n_junctions: int = 2) -> list[B
 
 def mesh_validity(mesh: HexMesh) -> tuple[int, float]:
     """(number of elements with a non-positive Jacobian, min scaled Jacobian), sampled at the
-    element nodes; curved elements of small meshes (< 2M nodes) are also sampled at Gauss points."""
-    from vesselhex.quality import scaled_jacobian
+    element nodes; curved elements of small meshes (< 2M cell-node entries) are also sampled at
+    Gauss points (mesh.untangle.sampled_validity)."""
+    from vesselhex.mesh.untangle import sampled_validity
 
-    sj = scaled_jacobian(mesh)
-    if mesh.order > 1 and mesh.cells.size < 2_000_000:
-        sj = np.minimum(sj, scaled_jacobian(mesh, samples="gauss"))
+    return _folds(sampled_validity(mesh)[0])
+
+
+def _folds(sj: np.ndarray) -> tuple[int, float]:
+    """(sampled folds: scaled Jacobian <= 0 or NaN, min scaled Jacobian) of per-element values."""
     return int(np.count_nonzero(~(sj > 0))), float(sj.min()) if sj.size else 1.0
 
 
@@ -146,7 +149,7 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     variants = (block_variants(block_options, len(skeleton.junctions())) if auto
                 else [block_options or BlockOptions()])
     best, tried, last_error = None, [], None
-    ranked, built, score, decisive = list(range(len(variants))), {}, [], False
+    ranked, built, score, top, decisive = list(range(len(variants))), {}, [], [], False
     if len(variants) > 1 and order * n_el > PROXY_N_EL:
         # rank the variants on a cheap mesh (linear, PROXY_N_EL elements per block edge) and mesh
         # at the requested resolution only the most promising ones
@@ -164,8 +167,8 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
             score.append((bad, -qmin, k))
             if bad == 0 and k == 0:
                 break
-        ranked = [k for _, _, k in sorted(score)][:FULL_TRIES]
         top = sorted(score)
+        ranked = [k for _, _, k in top][:FULL_TRIES]
         decisive = len(top) >= 2 and top[1][0] > PROXY_DECISIVE[0] * top[0][0] + PROXY_DECISIVE[1]
     from vesselhex.mesh.untangle import curved_validity, sampled_validity, untangle
 
@@ -182,7 +185,7 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
             continue
         with timer("quality"):
             sj, ratio = sampled_validity(mesh)  # as mesh_validity, per element, with the ratio
-            bad, qmin = int(np.count_nonzero(~(sj > 0))), float(sj.min()) if sj.size else 1.0
+            bad, qmin = _folds(sj)
         tried.append((bad, qmin))
         if best is None or (bad, -qmin) < (best[0], -best[1]):
             best = (bad, qmin, k, blocks, mesh, sj, ratio)
@@ -208,14 +211,14 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
             untangled = untangle(mesh, time_limit=UNTANGLE_SECONDS, surface=surface, seed=~(sj > 0) | (bound <= 0))
             cid = untangled["cells"]
             sj2 = sj.copy()
-            sj2[cid], r2 = sampled_validity(mesh, cid, gauss=mesh.cells.size < 2_000_000)
+            sj2[cid], r2 = sampled_validity(mesh, cid)
             if mesh.order > 1:
                 unc2 = untangled["after"]
             else:
                 b2 = bound.copy()
                 b2[cid] = curved_validity(mesh, ratio=r2, cells=cid)
                 unc2 = int(np.count_nonzero(b2 <= 0))
-            bad2, q2 = int(np.count_nonzero(~(sj2 > 0))), float(sj2.min())
+            bad2, q2 = _folds(sj2)
             if (bad2, unc2, -q2) < (bad, unc, -qmin):
                 bad, unc, qmin = bad2, unc2, q2
             else:
@@ -230,7 +233,7 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
                       f"proven valid remain (min scaled Jacobian {qmin:.3g}) after {len(variants)} block "
                       f"structure(s), {len(tried)} meshed at full resolution, and untangling", stacklevel=2)
     return blocks, mesh, {"variant": k, "tried": tried, "untangled": untangled, "uncertified": int(unc),
-                          "proxy": [(int(b), -float(q), int(v)) for b, q, v in sorted(score)]}
+                          "proxy": [(int(b), -float(q), int(v)) for b, q, v in top]}
 
 
 def _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, timer, caps=None,
