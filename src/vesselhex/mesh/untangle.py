@@ -168,7 +168,7 @@ def sampled_validity(mesh: HexMesh, cells: np.ndarray | None = None,
     """(scaled Jacobian, Jacobian ratio min det J / max |det J|), each (k,), of the elements
     `cells` (all by default) from one pass over their nodes; curved elements' scaled Jacobian is
     also sampled at Gauss points when `gauss` (default: meshes of fewer than 2M cell-node
-    entries, as pipeline.mesh_validity does). sj <= 0 (or NaN) is a sampled fold."""
+    entries). sj <= 0 (or NaN) is a sampled fold (pipeline.mesh_validity counts them)."""
     from vesselhex.quality import _ratio, jacobian_extremes, scaled_jacobian
 
     p = int(mesh.order)
