@@ -147,6 +147,41 @@ def test_untangle_slides_wall_nodes_along_the_surface(gmsh_api, tmp_path, p):
     assert np.array_equal(m.points[caps], X0[caps])
 
 
+@pytest.mark.parametrize("p", [2, 3])
+def test_curved_untangling_slides_the_wall_where_the_wall_face_itself_folds(gmsh_api, tmp_path, p):
+    # the first inner node of a straight (axial) wall edge slid along it to 0.1 of the edge (from
+    # 1/p): the node lattice stays valid, but the edge's Lagrange curve stops and runs backwards
+    # near the corner, so det J = 0 on it whatever the interior nodes do; sliding wall nodes
+    # (projected back) repairs it
+    from vesselhex.implicit.convolution import ConvolutionSurface
+    from vesselhex.mesh.untangle import untangle, untangle_linear
+    from vesselhex.pipeline import DEFAULT_LEVEL, mesh_skeleton
+    from vesselhex.skeleton import synthetic as S
+
+    sk = S.straight(radius=1.0, length=6.0)
+    surf = ConvolutionSurface(sk, level=DEFAULT_LEVEL)
+    m = mesh_skeleton(sk, order=p, n_el=2).mesh
+    wall = np.unique(m.bfaces[m.bface_tag == 1])
+    caps = np.unique(m.bfaces[m.bface_tag >= 2])
+    F = m.bfaces[m.bface_tag == 1].reshape(-1, p + 1, p + 1)
+    f = int(np.argmin(np.abs(m.points[F[:, 0, 0], 2] - 3.0)))
+    edge = F[f, 0, :] if abs(m.points[F[f, 0, p], 2] - m.points[F[f, 0, 0], 2]) > 1e-3 else F[f, :, 0]
+    a, b = m.points[edge[0]], m.points[edge[-1]]
+    assert np.linalg.norm(np.cross(b - a, [0.0, 0.0, 1.0])) < 1e-9  # axial, straight
+    m.points[edge[1]] = a + 0.1 * (b - a)
+    assert np.count_nonzero(gmsh_min_det_jac(gmsh_api, m, tmp_path / "before.msh") <= 0) >= 1
+    X0 = m.points.copy()
+    assert untangle_linear(m)["before"] == 0  # the lattice is not folded
+    assert untangle(m)["after"] >= 1  # the wall fixed: nothing can repair it
+    m.points[:] = X0
+    rep = untangle(m, surface=surf)
+    q = gmsh_min_det_jac(gmsh_api, m, tmp_path / "after.msh")
+    assert rep["after"] == 0 and np.all(q > 0), (rep, q.min())
+    v = np.abs(surf.value(m.points[wall])) / np.linalg.norm(surf.gradient(m.points[wall]), axis=1)
+    assert v.max() <= 1e-6
+    assert np.array_equal(m.points[caps], X0[caps])
+
+
 def test_linear_hex_positive_at_its_corners_can_fold_inside(gmsh_api, tmp_path):
     # a trilinear hex with 8 positive corner Jacobians and det J < 0 inside: the report's
     # Bezier count catches it, as gmsh's minDetJac does, where corner sampling does not

@@ -132,7 +132,7 @@ def _untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: f
                                     pinned=pinned)
             if first["before"] == 0:
                 first = None
-        rep = untangle_curved(sub, layers, max_iter, time_limit=left(), pinned=pinned)
+        rep = untangle_curved(sub, layers, max_iter, time_limit=left(), pinned=pinned, surface=surface)
         if first is not None:
             rep = {**rep, "lattice": first}
     mesh.points[used] = sub.points
@@ -223,6 +223,23 @@ def _region(mesh: HexMesh, H_all: np.ndarray, seed: np.ndarray, layers: int,
     return in_h, free, boundary[free]
 
 
+def tangent_frames(surface, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two (n, 3) unit tangent directions of the implicit surface at points x (n, 3) on it."""
+    g = np.asarray(surface.gradient(x), dtype=float)
+    g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+    t1 = np.cross(g, np.where(np.abs(g[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
+    t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-300)
+    return t1, np.cross(g, t1)
+
+
+def back_onto(surface, x: np.ndarray, fallback: np.ndarray, reach: float) -> np.ndarray:
+    """x (n, 3) projected onto the surface (search scale `reach`, a length); points whose
+    projection does not converge get `fallback` (n, 3), their last position on it."""
+    pr = surface.project(x, scale=np.full(len(x), reach))
+    ok = np.asarray(pr.converged, dtype=bool)
+    return np.where(ok[:, None], pr.points, fallback)
+
+
 def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=None, surface=None,
                      step: float = 0.5, time_limit: float = np.inf) -> np.ndarray:
     """Minimise the untangling functional over the free nodes of the region for each delta (a
@@ -256,11 +273,7 @@ def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=Non
         delta = delta_f * typical
         base = Xl[fw].copy()
         if fw.size:
-            g = np.asarray(surface.gradient(base * scale), dtype=float)
-            g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
-            t1 = np.cross(g, np.where(np.abs(g[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
-            t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-300)
-            t2 = np.cross(g, t1)
+            t1, t2 = tangent_frames(surface, base * scale)
 
         def put(z):
             Xl[fi] = z[: 3 * fi.size].reshape(-1, 3)
@@ -281,10 +294,7 @@ def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=Non
                        callback=stop)
         put(res.x)
         if fw.size:
-            pr = surface.project(Xl[fw] * scale, scale=np.full(fw.size, 20.0 * scale))
-            ok = np.asarray(pr.converged, dtype=bool)
-            Xl[fw[ok]] = pr.points[ok] / scale
-            Xl[fw[~ok]] = base[~ok]
+            Xl[fw] = back_onto(surface, Xl[fw] * scale, base * scale, 20.0 * scale) / scale
         done, improved = better(best_state, Xl, Hl)
         if improved:
             best, best_state = Xl[fl].copy(), Xl.copy()
@@ -546,7 +556,8 @@ def curved_validity(mesh: HexMesh, candidates: float = 0.3, depth: int = 3,
 
 
 def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
-                    depth: int = 3, check_every: int = 25, pinned: np.ndarray | None = None) -> dict:
+                    depth: int = 3, check_every: int = 25, pinned: np.ndarray | None = None,
+                    surface=None, step: float = 0.15) -> dict:
     """Untangle the folded curved (p >= 2) elements of `mesh` in place (mesh.points).
 
     Folded cells (Bezier lower bound of det J <= 0, see curved_validity) are grown by `layers`
@@ -557,7 +568,11 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
     soon as every cell of it is certified; otherwise the best state found (fewest uncertified
     cells, then largest minimum bound) is kept. Stops after `time_limit` seconds.
     Returns {"before", "after": uncertified cells of the mesh, "moved": nodes moved, "region":
-    cells in the region, "seconds"}. Nodes `pinned` (N,) bool never move. The final
+    cells in the region, "seconds"}. Nodes `pinned` (N,) bool never move. With `surface`, the
+    region's wall nodes (not those of caps or their rims) slide too: in their tangent plane, at
+    most `step` x the element size per stage, projected back onto the surface after each stage
+    (a fold at a wall face's corner or edge comes from the wall face itself: the interior nodes
+    alone cannot repair it). The final
     certification of the region is inside time_limit (it costs at most what one check of the
     region does)."""
     t0 = time.perf_counter()
@@ -573,7 +588,12 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
     region = _element_neighbourhood(mesh.cells, bad, layers, N)
     C = mesh.cells[region]
     fixed = np.zeros(N, dtype=bool)
-    fixed[mesh.bfaces.ravel()] = True
+    wall = np.zeros(N, dtype=bool)
+    if surface is None:
+        fixed[mesh.bfaces.ravel()] = True
+    else:
+        wall[mesh.bfaces[mesh.bface_tag == 1].ravel()] = True
+        fixed[mesh.bfaces[mesh.bface_tag != 1].ravel()] = True  # caps and their rims stay
     fixed[mesh.cells[~region].ravel()] = True
     if pinned is not None:
         fixed |= pinned
@@ -582,6 +602,8 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
     loc[used] = np.arange(used.size)
     Cl = loc[C]
     free = loc[used[~fixed[used]]]
+    on_wall = wall[used][free]
+    fi, fw = free[~on_wall], free[on_wall]
     rep["region"] = int(C.shape[0])
     if free.size == 0:
         rep["seconds"] = time.perf_counter() - t0
@@ -609,21 +631,36 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
         if time.perf_counter() > deadline:
             break
         delta = delta_f * typical
+        base = Y[fw].copy()
+        t1 = t2 = np.zeros((0, 3))
+        if fw.size:
+            t1, t2 = tangent_frames(surface, base * scale + origin)
+
+        def put(z):
+            Y[fi] = z[: 3 * fi.size].reshape(-1, 3)
+            if fw.size:
+                a = z[3 * fi.size:].reshape(-1, 2)
+                Y[fw] = base + a[:, :1] * t1 + a[:, 1:] * t2
 
         def f(z):
-            Y[free] = z.reshape(-1, 3)
+            put(z)
             calls[0] += 1
             if time.perf_counter() > deadline:
                 raise _Stop
             if calls[0] % check_every == 0 and quality(Y)[0] == 0:
                 raise _Stop
             E, G = _ho_energy(Y, Cl, p, V, D, delta, bezier)
-            return E, G[free].ravel()
+            gw = G[fw]
+            return E, np.concatenate([G[fi].ravel(), np.stack([(gw * t1).sum(1), (gw * t2).sum(1)], 1).ravel()])
 
+        z0 = np.concatenate([Y[fi].ravel(), np.zeros(2 * fw.size)])
+        bounds = [(None, None)] * (3 * fi.size) + [(-step, step)] * (2 * fw.size)
         try:
-            minimize(f, Y[free].ravel(), jac=True, method="L-BFGS-B", options={"maxiter": max_iter})
+            minimize(f, z0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter})
         except _Stop:
             pass
+        if fw.size:
+            Y[fw] = (back_onto(surface, Y[fw] * scale + origin, base * scale + origin, 20.0 * scale) - origin) / scale
         qy = quality(Y)
         if (qy[0], -qy[1]) < (best_q[0], -best_q[1]):
             best_q, best = qy, Y.copy()
