@@ -120,14 +120,10 @@ SKELETONS = {
 
 
 
-# Known gap (issue "Healthy vessel trees from a skeleton" stays open): the SynthAorta arches carry
-# three supra-aortic branches 12-17 mm apart on a 13 mm aorta, attached by flared side-branch
-# junctions. Cases 1, 4, 5, 6, 8 and 10 are valid at every (p, n_el) before any untangling, so they
-# must pass; the others keep 1-8 folded elements in the thinnest branch's flare next to a wider one,
-# which the (time-bounded, hence machine-dependent) untangling removes in most meshes but not all.
-# Those run, measuring, as non-strict xfails until the flare is fixed.
-SYNTHAORTA_VALID_AS_BUILT = {1, 4, 5, 6, 8, 10}
-SYNTHAORTA_GAP = pytest.mark.xfail(reason="thin side branch's flare next to a wider one folds", strict=False)
+# Cases 1, 4, 5, 6, 8 and 10 are valid at every (p, n_el) as built; the others have 1-10 curved
+# elements folded at the wall of the flares between close side branches, which the untangling
+# (wall nodes sliding along the surface) repairs in at most 4 s of its 10 s here (SynthAorta
+# 2, 3, 7, 9 at p = 2, 3), so the result does not depend on the machine's speed.
 
 
 # ---------------------------------------------------------------- 1. SynthAorta, every (p, n_el)
@@ -135,9 +131,7 @@ SYNTHAORTA_GAP = pytest.mark.xfail(reason="thin side branch's flare next to a wi
 @pytest.mark.slow
 @pytest.mark.parametrize("p", ORDERS)
 @pytest.mark.parametrize("case", SYNTH_CASES)
-def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, monkeypatch, request, case, p):
-    if case not in SYNTHAORTA_VALID_AS_BUILT:
-        request.applymarker(SYNTHAORTA_GAP)
+def test_synthaorta_valid_in_gmsh(gmsh_api, tmp_path, monkeypatch, case, p):
     # the product's automatic path (block variants, then untangling), with the untangling bounded
     # to 10 s a mesh (default 60 s) so that the 90 meshes of the matrix fit in CI time
     monkeypatch.setattr(pipeline, "UNTANGLE_SECONDS", 10.0)

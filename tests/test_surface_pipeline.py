@@ -98,10 +98,9 @@ def local_radius(sk, x: np.ndarray) -> np.ndarray:
 # Known gap (issue "From a triangulated vessel surface" stays open): the coronary phantom's tubes
 # are pushed into their parents, leaving thin slits in the input surface at two joins (gaps under
 # 0.2 r wide and about 0.7 r deep, about 0.05% of the wall): no mesh wall at 2 elements per block
-# edge follows them (fidelity), and one curved element next to the slit at the second bifurcation
-# folds at p = 2.
-KNOWN_GAPS = {("coronary-phantom", "fidelity"): "coronary phantom: thin slits in the input surface at two joins",
-              ("coronary-phantom", "valid", 2): "coronary phantom: a p=2 element folds next to a slit"}
+# edge follows them (fidelity). (The curved elements that fold next to a slit at p = 2 are
+# repaired by the untangling's sliding wall nodes: that test is strict.)
+KNOWN_GAPS = {("coronary-phantom", "fidelity"): "coronary phantom: thin slits in the input surface at two joins"}
 
 
 def _known_gap(request, *key):
