@@ -85,7 +85,8 @@ def test_pushing_the_wider_branch_grows_long_half_tubes(monkeypatch):
 def test_sections_that_would_cut_each_other_are_dropped():
     # a polyline bent by 90 deg: a section just past the bend, tilted by 45 deg against the one at
     # the bend, would cut it inside the vessel (radius 1); sections far enough apart stay
-    from vesselhex.blocks.build import Polyline, _untilted
+    from vesselhex.blocks.build import _untilted
+    from vesselhex.blocks.geometry import Polyline
 
     pl = Polyline(np.array([[0.0, 0, 0], [0, 0, 4], [4, 0, 4]]), np.ones(3))
     n_bend = np.array([1.0, 0, 1]) / np.sqrt(2)

@@ -24,15 +24,14 @@ import numpy as np
 from vesselhex.blocks import sidebranch as SB
 from vesselhex.blocks import template as T
 from vesselhex.blocks.checks import corner_jacobians, tag_faces
+from vesselhex.blocks.geometry import RAY_WINDOW, Polyline, branch_radii, plane_dirs, rays, wall_points
 from vesselhex.blocks.frames import (any_perpendicular, arclength, reduce_quarter, rotate_about,
                                      rotation_minimising, signed_angle)
 from vesselhex.blocks.structure import BlockStructure
 from vesselhex.errors import MeshingError, OptionError
-from vesselhex.implicit.projection import ray_to_surface
 from vesselhex.skeleton.graph import Skeleton
 
 
-RAY_WINDOW = (0.7, 1.4)  # accepted wall-ray length, in section radii; else in-plane projection
 
 
 @dataclass
@@ -90,28 +89,6 @@ class BlockOptions:
 
 
 # ----------------------------------------------------------------------------- polylines
-class Polyline:
-    """A branch's polyline with arc length, radius and tangent lookup."""
-
-    def __init__(self, points: np.ndarray, radii: np.ndarray):
-        self.p = points
-        self.r = radii
-        seg = np.diff(points, axis=0)
-        self.len = np.linalg.norm(seg, axis=1)
-        self.dir = seg / self.len[:, None]
-        self.s = np.concatenate([[0.0], np.cumsum(self.len)])
-        self.length = float(self.s[-1])
-
-    def at(self, t: np.ndarray):
-        """Positions (k,3), radii (k,), segment tangents (k,3) at arc lengths t (k,)."""
-        t = np.clip(np.asarray(t, dtype=float), 0.0, self.length)
-        j = np.clip(np.searchsorted(self.s, t, side="right") - 1, 0, len(self.len) - 1)
-        w = ((t - self.s[j]) / self.len[j])[:, None]
-        pos = self.p[j] * (1 - w) + self.p[j + 1] * w
-        rad = self.r[j] * (1 - w[:, 0]) + self.r[j + 1] * w[:, 0]
-        return pos, rad, self.dir[j]
-
-
 def branch_paths(sk: Skeleton) -> list[np.ndarray]:
     """Chains of point ids between key points (terminals and junctions), each starting at a key point."""
     deg = sk.degree()
@@ -330,7 +307,7 @@ def _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt):
         X = f["X"]
         r_d = 0.5 * float(R[hub["out"][si]] + R[hub["out"][sj]])
         reach = 20.0 * max(r_d, float(R[hub["point"]]))
-        t, hit = _rays(surface, X[None], bis[None], np.array([reach]))
+        t, hit = rays(surface, X[None], bis[None], np.array([reach]))
         if not hit[0]:
             continue
         shift = float(t[0]) - opt.carina * r_d
@@ -447,61 +424,6 @@ def _moved_degrees(deg: np.ndarray, n_points: int, hubs: list) -> np.ndarray:
     return deg2
 
 
-def _branch_radii(R: np.ndarray, path: np.ndarray, deg: np.ndarray) -> np.ndarray:
-    """Radii along a branch; at a bifurcation end the branch keeps its own radius (the smaller of
-    the junction's and its neighbour's), as the convolution surface does (junction_radius="branch")."""
-    r = R[path].astype(float).copy()
-    if deg[path[0]] >= 3:
-        r[0] = min(r[0], r[1])
-    if deg[path[-1]] >= 3:
-        r[-1] = min(r[-1], r[-2])
-    return r
-
-
-# ----------------------------------------------------------------------------- rays
-def _rays(surface, origins, dirs, tmax):
-    t, hit = ray_to_surface(surface, origins, dirs, tmax)
-    return np.asarray(t, dtype=float), np.asarray(hit, dtype=bool)
-
-
-def _plane_dirs(e1: np.ndarray, e2: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """(k, a, 3) in-plane directions at the given angles for frames e1, e2 (k, 3)."""
-    c, s = np.cos(angles), np.sin(angles)
-    return e1[:, None, :] * c[None, :, None] + e2[:, None, :] * s[None, :, None]
-
-
-def _wall_points(surface, centre, dirs, radius, normal, on_cap=None):
-    """Wall points along in-plane rays (k, a, 3) from centres (k, 3); falls back to a projection
-    within the section plane from the nominal circle where a ray misses or is far off.
-    on_cap: (k, 3) inward unit normals of sections that lie on a cap of a closed surface (zero
-    rows elsewhere): their rays start just inside the vessel and their points are projected back
-    into the section plane."""
-    k, a, _ = dirs.shape
-    r = np.repeat(radius, a)
-    nrm = np.repeat(normal, a, axis=0)
-    o = np.repeat(centre, a, axis=0)
-    d = dirs.reshape(-1, 3)
-    inward = np.zeros((k * a, 3)) if on_cap is None else np.repeat(on_cap, a, axis=0)
-    cap = np.any(inward != 0, axis=1)
-    t, hit = _rays(surface, o + 0.02 * r[:, None] * inward, d, 2.5 * r)
-    ok = hit & (t > RAY_WINDOW[0] * r) & (t < RAY_WINDOW[1] * r)
-    pts = o + d * np.where(ok, t, r)[:, None]
-    redo = ~ok | cap
-    if redo.any():
-        idx = np.flatnonzero(redo)
-        proj = surface.project(pts[idx], scale=r[idx], plane_normal=nrm[idx])
-        good = np.asarray(proj.converged, dtype=bool)
-        pts[idx[good]] = proj.points[good]
-        # where the in-plane projection fails, a ray hit outside the usual window still lies on the wall
-        far = idx[~good & hit[idx] & ~cap[idx]]
-        pts[far] = o[far] + d[far] * t[far, None]
-        lost = idx[~good & ~(hit[idx] & ~cap[idx])]
-        if lost.size:
-            raise MeshingError(f"{lost.size} cross-section wall point(s) could not be placed on the surface "
-                               f"(near {np.round(pts[lost[0]], 3).tolist()})")
-    return pts.reshape(k, a, 3)
-
-
 # ----------------------------------------------------------------------------- main
 def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = None,
                  terminal_planes: dict | None = None) -> BlockStructure:
@@ -539,7 +461,7 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
     P, R, deg, paths, hubs = _hubs(SB._DegreeView(sk, plan.degree) if plan else sk, paths, opt)
     P, R, deg = _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt)
     P, R, deg = _offset_side_junctions(P, R, deg, paths, hubs, opt)
-    radii = [_branch_radii(R, p, deg) for p in paths]
+    radii = [branch_radii(R, p, deg) for p in paths]
     for hub in hubs:  # inside a merged cluster a branch keeps the radius it leaves the cluster with
         for slot, (b, end) in hub["branch_end"].items():
             pre = hub["prefix"].get(slot, 0.0)
@@ -652,12 +574,12 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
     sec_e2 = np.cross(sec_nrm, sec_e1)
 
     # --- section vertices
-    dirs = _plane_dirs(sec_e1, sec_e2, T.WALL_ANGLES)
+    dirs = plane_dirs(sec_e1, sec_e2, T.WALL_ANGLES)
     for a in atts:  # node k of the mid section looks into the opening: a dummy ray, set below
         a.m_k = SB.opening_node(dirs[a.secs[1]], a.u)
         a.dir_k = dirs[a.secs[1], a.m_k].copy()
         dirs[a.secs[1], a.m_k] = dirs[a.secs[1], (a.m_k + 4) % 8]
-    walls = _wall_points(surface, sec_pos, dirs, sec_rad, sec_nrm, on_cap)
+    walls = wall_points(surface, sec_pos, dirs, sec_rad, sec_nrm, on_cap)
     sec_v = np.empty((ns, T.N_SECTION, 3))
     sec_v[:, 9:] = walls
     sec_v[:, T.inner_id(0, 0)] = sec_pos
@@ -788,8 +710,8 @@ def _shared_positions(surface, lines, clear, opt) -> dict:
         pos, rad, tan = pl.at(ts)
         e1 = np.array([any_perpendicular(n) for n in tan])
         e2 = np.cross(tan, e1)
-        dirs = _plane_dirs(e1, e2, T.WALL_ANGLES)
-        t, hit = _rays(surface, np.repeat(pos, 8, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * rad, 8))
+        dirs = plane_dirs(e1, e2, T.WALL_ANGLES)
+        t, hit = rays(surface, np.repeat(pos, 8, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * rad, 8))
         ratio = np.where(hit, t / np.repeat(rad, 8), 2.5).reshape(-1, 8)
         bad = np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1)
         # prefer the proportional split among near-equal candidates
@@ -968,9 +890,9 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
     cen, nrm, rad, owner = map(np.concatenate, (cen, nrm, rad, owner))
     e1 = np.array([any_perpendicular(n) for n in nrm])
     e2 = np.cross(nrm, e1)
-    dirs = _plane_dirs(e1, e2, T.WALL_ANGLES)
+    dirs = plane_dirs(e1, e2, T.WALL_ANGLES)
     o = np.repeat(cen, 8, axis=0)
-    t, hit = _rays(surface, o, dirs.reshape(-1, 3), np.repeat(2.5 * rad, 8))
+    t, hit = rays(surface, o, dirs.reshape(-1, 3), np.repeat(2.5 * rad, 8))
     ratio = np.where(hit, t / np.repeat(rad, 8), np.inf).reshape(-1, 8)
     bad = np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1)
     limit = np.log(opt.clean_ratio)
@@ -1068,7 +990,7 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
                 o.append(c)
                 dirs.append(sign * np.cross(ed, n_out))
                 tm.append(2.5 * r)
-        t, hit = _rays(surface, np.array(o), np.array(dirs), np.array(tm))
+        t, hit = rays(surface, np.array(o), np.array(dirs), np.array(tm))
         r_ = np.array(tm) / 2.5
         t = np.where(hit & (t > RAY_WINDOW[0] * r_) & (t < RAY_WINDOW[1] * r_), t, r_)
         apex = np.array(o) + t[:, None] * np.array(dirs)
@@ -1081,7 +1003,7 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
             mo.append(X)
             md.append(np.cos(phi) * b0 + np.sin(phi) * b1)
             mt.append(3.0 * max(np.linalg.norm(secs[0][0] - X), np.linalg.norm(secs[1][0] - X)) + 3 * secs[0][1])
-        tw, hw = _rays(surface, np.array(mo), np.array(md), np.array(mt))
+        tw, hw = rays(surface, np.array(mo), np.array(md), np.array(mt))
         for p_i, (info, X, d, b0, b1, si, sj, ends, secs) in enumerate(pairs):
             sector = (info["ang"][sj] - info["ang"][si]) % (2 * np.pi)
             foot = [np.arctan2(r, np.linalg.norm(c - X)) for c, r, _ in secs]
@@ -1131,7 +1053,7 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
     rmax = float(max(sec_rad[s] for s in secs))
     reach = float(max(np.linalg.norm(sec_v[s, 4] - Xp) for s in secs)) + 2 * rmax
     # reference segment from wall to wall along d
-    t, hit = _rays(surface, np.array([Xp, Xp]), np.array([d, -d]), np.array([reach, reach]))
+    t, hit = rays(surface, np.array([Xp, Xp]), np.array([d, -d]), np.array([reach, reach]))
     if not hit.all():
         raise MeshingError(f"bifurcation at {np.round(Xp, 3).tolist()}: the reference line does not reach the wall")
     top, bot = Xp + t[0] * d, Xp - t[1] * d
@@ -1183,7 +1105,7 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
             delta = sector
         phi = a_i + 0.5 * delta
         w = np.cos(phi) * b0 + np.sin(phi) * b1
-        t2, h2 = _rays(surface, M[None], w[None], np.array([reach]))
+        t2, h2 = rays(surface, M[None], w[None], np.array([reach]))
         if not h2[0]:
             raise MeshingError(f"bifurcation at {np.round(Xp, 3).tolist()}: middle section does not reach the wall"
                                f" (value at centre {float(surface.value(M[None])[0]):.3g}, reach {reach:.3g}, "
@@ -1197,7 +1119,7 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
             nrm /= np.linalg.norm(nrm)
             if nrm @ (c - M) < 0:
                 nrm = -nrm
-            tt, hh = _rays(surface, c[None], nrm[None], np.array([reach]))
+            tt, hh = rays(surface, c[None], nrm[None], np.array([reach]))
             mids.append(c + (tt[0] if hh[0] else 0.0) * nrm)
         W1, W3 = mids
         Tn = [M + T.F_CORNER * (W3 - M), M + T.F_MID * (W2 - M), M + T.F_CORNER * (W1 - M)]

@@ -34,6 +34,7 @@ import numpy as np
 
 from vesselhex.blocks import template as T
 from vesselhex.blocks.frames import any_perpendicular, arclength
+from vesselhex.blocks.geometry import Polyline, branch_radii, plane_dirs, rays, wall_points
 
 PARENT_ANGLE = 120.0   # deg, smallest angle between the two parent branches
 SIDE_ANGLE = 25.0      # deg, smallest angle between the side branch and the parent's axis
@@ -128,12 +129,11 @@ def smooth_tangent(pl, s: np.ndarray, window: np.ndarray) -> np.ndarray:
 
 def _section_rays(surface, centre, normal, radius, n_rays=N_RAYS):
     """(k, n_rays) wall distance / radius of in-plane rays (inf where a ray misses)."""
-    from vesselhex.blocks.build import _plane_dirs, _rays
 
     e1 = np.array([any_perpendicular(n) for n in normal])
     e2 = np.cross(normal, e1)
-    dirs = _plane_dirs(e1, e2, np.arange(n_rays) * (2 * np.pi / n_rays))
-    t, hit = _rays(surface, np.repeat(centre, n_rays, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * radius, n_rays))
+    dirs = plane_dirs(e1, e2, np.arange(n_rays) * (2 * np.pi / n_rays))
+    t, hit = rays(surface, np.repeat(centre, n_rays, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * radius, n_rays))
     return np.where(hit, t / np.repeat(radius, n_rays), np.inf).reshape(-1, n_rays)
 
 
@@ -144,7 +144,6 @@ def _clean(ratio: np.ndarray, clean_ratio: float) -> np.ndarray:
 def _rim_flat(surface, centre, normal, radius, u, alpha, tol, with_centre: bool = True) -> np.ndarray:
     """(k,) whether the wall along rays at 0, +-alpha from u (projected into each section plane)
     is within tol of the section's own radius (median of the rays facing away from u)."""
-    from vesselhex.blocks.build import _rays
 
     w = u[None] - (normal @ u)[:, None] * normal
     w /= np.linalg.norm(w, axis=1, keepdims=True)
@@ -152,7 +151,7 @@ def _rim_flat(surface, centre, normal, radius, u, alpha, tol, with_centre: bool 
     ang = np.concatenate([[-alpha, 0.0, alpha], np.radians([90, 135, 180, 225, 270])])
     dirs = np.cos(ang)[None, :, None] * w[:, None] + np.sin(ang)[None, :, None] * v[:, None]
     n = len(ang)
-    t, hit = _rays(surface, np.repeat(centre, n, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * radius, n))
+    t, hit = rays(surface, np.repeat(centre, n, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * radius, n))
     t = np.where(hit, t, np.inf).reshape(-1, n)
     ref = np.median(t[:, 3:], axis=1)
     rim = t[:, :3] if with_centre else t[:, [0, 2]]
@@ -245,7 +244,6 @@ def join_chains(paths: list, through: dict) -> tuple[list, dict]:
 def plan_attachments(sk, paths: list, surface, opt, exclude=frozenset()):
     """Choose the side-branch junctions, join their parents into chains and lay out each opening.
     Returns a Plan (paths, degree view, attachments) or None when no junction qualifies."""
-    from vesselhex.blocks.build import Polyline, _branch_radii
 
     cand = {X: v for X, v in _candidates(sk, paths, opt).items() if X not in exclude}
     P, R = sk.points, sk.radii
@@ -260,7 +258,7 @@ def plan_attachments(sk, paths: list, surface, opt, exclude=frozenset()):
         for X, (_, _, (sb, se)) in cand.items():
             chain = new_paths[chain_of[X]]
             side = paths[sb] if se == 0 else paths[sb][::-1]
-            a = _layout(surface, P, R, deg, chain, side, X, opt, Polyline, _branch_radii)
+            a = _layout(surface, P, R, deg, chain, side, X, opt)
             if a is None:
                 drop.add(X)
             else:
@@ -291,9 +289,8 @@ def _shared_section(surface, chain, P, R, deg, a, b, s_lo: float, s_hi: float) -
     in the middle half of the gap when SHARED_AT is "lowest", else the gap's midpoint."""
     if SHARED_AT != "lowest":
         return 0.5 * (s_lo + s_hi)
-    from vesselhex.blocks.build import Polyline, _branch_radii, _rays
 
-    ch = Polyline(P[chain], _branch_radii(R, chain, deg))
+    ch = Polyline(P[chain], branch_radii(R, chain, deg))
     ts = s_lo + (s_hi - s_lo) * np.linspace(0.25, 0.75, 9)
     c, rr, _ = ch.at(ts)
     nrm = smooth_tangent(ch, ts, rr)
@@ -304,7 +301,7 @@ def _shared_section(surface, chain, P, R, deg, a, b, s_lo: float, s_hi: float) -
         v = np.cross(nrm, w)
         ang = np.array([-att.alpha, 0.0, att.alpha, np.pi])
         dirs = np.cos(ang)[None, :, None] * w[:, None] + np.sin(ang)[None, :, None] * v[:, None]
-        t, hit = _rays(surface, np.repeat(c, 4, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * rr, 4))
+        t, hit = rays(surface, np.repeat(c, 4, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * rr, 4))
         t = np.where(hit, t, 2.5 * np.repeat(rr, 4)).reshape(-1, 4)
         score = np.maximum(score, (t[:, :3].max(axis=1) - t[:, 3]) / att.r_b)
     return float(ts[int(np.argmin(score + 0.02 * np.abs(ts - 0.5 * (s_lo + s_hi)) / (s_hi - s_lo)))])
@@ -315,9 +312,9 @@ def _arc_of(path: np.ndarray, P: np.ndarray, X: int) -> float:
     return float(arclength(P[path[: i + 1]])[-1])
 
 
-def _layout(surface, P, R, deg, chain, side, X, opt, Polyline, _branch_radii):
+def _layout(surface, P, R, deg, chain, side, X, opt):
     """Opening, footprint and flare position of one side branch; None if it does not fit."""
-    ch = Polyline(P[chain], _branch_radii(R, chain, deg))
+    ch = Polyline(P[chain], branch_radii(R, chain, deg))
     r_side = R[side].astype(float).copy()
     r_side[0] = r_side[1]
     sd = Polyline(P[side], r_side)
@@ -546,7 +543,6 @@ def set_rims(surface, atts, sec_v, sec_pos, sec_e1, sec_e2, sec_rad, sec_nrm) ->
     the wall, in place in sec_v (ns, 17, 3)); their inner corner nodes follow to angle
     (alpha + 45 deg) / 2, at the template's fraction of the new wall distance (the ring quads on
     both sides stay convex for alpha down to ~12 deg)."""
-    from vesselhex.blocks.build import _plane_dirs, _wall_points
 
     ss, dd, gg = [], [], []
     # a section shared by two openings (same node k) takes the combination SHARED_RIM of their angles
@@ -565,11 +561,11 @@ def set_rims(surface, atts, sec_v, sec_pos, sec_e1, sec_e2, sec_rad, sec_nrm) ->
             alpha = max(al) if SHARED_RIM == "max" else float(np.mean(al))
             ang = base + np.array([-alpha, alpha])
             gam = base + 0.5 * (np.array([-alpha, alpha]) + np.array([-np.pi / 4, np.pi / 4]))
-            dd.append(_plane_dirs(sec_e1[sec][None], sec_e2[sec][None], ang)[0])
-            gg.append(_plane_dirs(sec_e1[sec][None], sec_e2[sec][None], gam)[0])
+            dd.append(plane_dirs(sec_e1[sec][None], sec_e2[sec][None], ang)[0])
+            gg.append(plane_dirs(sec_e1[sec][None], sec_e2[sec][None], gam)[0])
             ss.append(sec)
     ss = np.asarray(ss)
-    rim = _wall_points(surface, sec_pos[ss], np.asarray(dd), sec_rad[ss], sec_nrm[ss])
+    rim = wall_points(surface, sec_pos[ss], np.asarray(dd), sec_rad[ss], sec_nrm[ss])
     q = 0
     for a in atts:
         for sec in a.secs:
@@ -690,7 +686,6 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
                 sec_nodes[T.wall_id(gx, gy)] = sec_vid[side_sec, T.wall_id(int(g[0]), int(g[1]))]
     # the flare: FLARE_LAYERS layers; the intermediate rings interpolate the disk and the section,
     # their wall nodes cast onto the wall from the ring's centre (they follow the fillet)
-    from vesselhex.blocks.build import _rays
 
     pos_of = {}
     for ia in range(3):
@@ -711,7 +706,7 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
         c = X[T.inner_id(0, 0)]
         d = X[9:] - c
         L = np.linalg.norm(d, axis=1)
-        t, hit = _rays(surface, np.repeat(c[None], 8, axis=0), d / L[:, None], 2.0 * L)
+        t, hit = rays(surface, np.repeat(c[None], 8, axis=0), d / L[:, None], 2.0 * L)
         X[9:] = np.where(hit[:, None], c + t[:, None] * d / L[:, None], X[9:])
         for k in range(9):  # inner nodes along their wall node's ray, as in the template
             if k != T.inner_id(0, 0):
