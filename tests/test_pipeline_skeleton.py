@@ -326,3 +326,21 @@ def test_bifurcation_family(gmsh_api, tmp_path, key):
     # linear single-element mesh = the blocks with their (already projected) wall vertices
     m1 = generate_mesh(blocks, surface, order=1, n_el=1)
     assert Q.min_det_jacobian(m1).min() > 0
+
+
+def test_variant_valid_on_the_proxy_but_folded_at_full_resolution_gets_a_second_try(gmsh_api, tmp_path, monkeypatch):
+    # ratio 0.3 symmetric bifurcation at p=3, n_el=4: the two-layer junction is valid on the
+    # linear proxy but folds (16 elements) at full resolution; the four-layer one is valid. The
+    # other variants do not apply here (no side branch) and build the same blocks: not meshed again
+    monkeypatch.setattr(pipeline, "UNTANGLE_SECONDS", 0.0)  # no repair: the blocks must do it
+    sk = S.bifurcation(35, 35, 1.0, 0.3, 0.3)
+    surface = ConvolutionSurface(sk, level=pipeline.DEFAULT_LEVEL)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        blocks, mesh, info = build_and_mesh(sk, surface, 3, 4)
+    assert info["tried"][0][0] > 0 and len(info["tried"]) == 2, info["tried"]
+    assert [v for _, _, v in info["proxy"]] == [0, 2], info["proxy"]
+    path = tmp_path / "r03_p3n4.msh"
+    write_msh(path, mesh, binary=True)
+    q = gmsh_min_det_jac(gmsh_api, path)
+    assert info["variant"] == 2 and np.all(q > 0), describe_bad(q, mesh, blocks)

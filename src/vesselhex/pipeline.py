@@ -29,7 +29,10 @@ SURFACE_SUFFIXES = (".stl", ".obj", ".ply", ".vtp", ".vtk")
 UNTANGLE_SECONDS = 60.0  # time bound of the local untangling (large meshes, many folds)
 PROXY_N_EL = 2  # block variants are ranked on a linear mesh with this many elements per block edge
 FULL_TRIES = 2  # ... and at most this many are meshed at the requested order and resolution,
-# the second only when the first folds, is small and the proxy ranking is not decisive: over
+# the second only when the first folds, is small and the proxy ranking is not decisive (a first
+# variant valid on the proxy is ranked alone; when it folds at full resolution the others are
+# ranked then, and the next best is meshed: a symmetric bifurcation of radius ratio 0.3 at p=3
+# n_el=4 folds in 16 elements with two-layer junctions and none with four). Over
 # SynthAorta cases 1-10 at p=2 n_el=2 and cases 1, 2, 7 at p=3 n_el=4 the second full mesh had
 # fewer sampled folds once in 13 (case 3 p2n2: 13 vs 15, the same 15 not proven valid) and more
 # in 10, while at p=3 n_el=12 it costs as much again as the first (~10 s)
@@ -129,6 +132,25 @@ def mesh_validity(mesh: HexMesh) -> tuple[int, float]:
     return _folds(sampled_validity(mesh)[0])
 
 
+def _decisive(top: list) -> bool:
+    """Whether the proxy ranking `top` puts its first far enough ahead to mesh no second one."""
+    return len(top) >= 2 and top[1][0] > PROXY_DECISIVE[0] * top[0][0] + PROXY_DECISIVE[1]
+
+
+def _proxy_folds(top: list) -> bool:
+    """Whether the best proxy score of `top` (rank's output) has folds (or there is none)."""
+    return not top or top[0][0] > 0
+
+
+def _structure_key(blocks: BlockStructure) -> bytes:
+    """Identity of a block structure (variants whose options do not apply build the same one)."""
+    import hashlib
+
+    h = hashlib.sha1(np.ascontiguousarray(blocks.vertices).tobytes())
+    h.update(np.ascontiguousarray(blocks.hexes).tobytes())
+    return h.digest()
+
+
 def _folds(sj: np.ndarray) -> tuple[int, float]:
     """(sampled folds: scaled Jacobian <= 0 or NaN, min scaled Jacobian) of per-element values."""
     return int(np.count_nonzero(~(sj > 0))), float(sj.min()) if sj.size else 1.0
@@ -149,39 +171,67 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     variants = (block_variants(block_options, len(skeleton.junctions())) if auto
                 else [block_options or BlockOptions()])
     best, tried, last_error = None, [], None
-    ranked, built, score, top, decisive = list(range(len(variants))), {}, [], [], False
-    if len(variants) > 1 and order * n_el > PROXY_N_EL:
-        # rank the variants on a cheap mesh (linear, PROXY_N_EL elements per block edge) and mesh
-        # at the requested resolution only the most promising ones
-        for k, opt in enumerate(variants):
+    built, seen, score = {}, {}, {}  # variant -> blocks; structure hash -> first variant; proxy scores
+    use_proxy = len(variants) > 1 and order * n_el > PROXY_N_EL
+
+    def build(k):
+        """The blocks of variant k, or None when they fail or repeat an earlier variant's."""
+        nonlocal last_error
+        if k not in built:
             try:
                 with timer("blocks"):
-                    built[k] = build_blocks(skeleton, surface, opt, terminal_planes=terminal_planes)
+                    blocks = build_blocks(skeleton, surface, variants[k], terminal_planes=terminal_planes)
+            except MeshingError as exc:
+                last_error = last_error or exc  # report the failure of the requested options
+                built[k] = None
+                return None
+            key = _structure_key(blocks)
+            built[k] = blocks if seen.setdefault(key, k) == k else None
+        return built[k]
+
+    def rank(upto):
+        """Proxy-score variants up to index `upto` (exclusive); (invalid, -min SJ, k) ascending."""
+        nonlocal last_error
+        for k in range(upto):
+            if k in score or build(k) is None:
+                continue
+            try:
                 with timer("mesh"):
                     proxy = generate_mesh(built[k], surface, order=1, n_el=PROXY_N_EL)
             except MeshingError as exc:
                 last_error = last_error or exc
+                built[k] = None
                 continue
             with timer("quality"):
                 bad, qmin = mesh_validity(proxy)
-            score.append((bad, -qmin, k))
-            if bad == 0 and k == 0:
-                break
-        top = sorted(score)
-        ranked = [k for _, _, k in top][:FULL_TRIES]
-        decisive = len(top) >= 2 and top[1][0] > PROXY_DECISIVE[0] * top[0][0] + PROXY_DECISIVE[1]
+            score[k] = (bad, -qmin, k)
+        return sorted(score.values())
+
+    # rank the variants on a cheap mesh (linear, PROXY_N_EL elements per block edge), the first
+    # alone when it is valid there; mesh at the requested resolution the most promising ones. When
+    # that folds, the others are ranked too and the next best is meshed (while the mesh is small)
+    top = []
+    if use_proxy:
+        top = rank(1)
+        if _proxy_folds(top):
+            top = rank(len(variants))
+    queue = [k for _, _, k in top] if use_proxy else list(range(len(variants)))
+    decisive = _decisive(top)
+    meshed: set = set()
     from vesselhex.mesh.untangle import curved_validity, sampled_validity, untangle
 
-    for k in ranked:
-        opt = variants[k]
+    while queue and len(tried) < (FULL_TRIES if use_proxy else len(variants)):
+        k = queue.pop(0)
+        blocks = build(k)
+        if blocks is None or k in meshed:
+            continue
+        meshed.add(k)
         try:
-            with timer("blocks"):
-                blocks = built[k] if k in built else build_blocks(skeleton, surface, opt, terminal_planes=terminal_planes)
             with timer("mesh"):
                 mesh = generate_mesh(blocks, surface, order=order, n_el=n_el, progress=progress)
         except MeshingError as exc:
             tried.append((None, None))
-            last_error = last_error or exc  # report the failure of the requested options
+            last_error = last_error or exc
             continue
         with timer("quality"):
             sj, ratio = sampled_validity(mesh)  # as mesh_validity, per element, with the ratio
@@ -193,6 +243,10 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
             break
         if decisive or mesh.n_points >= SECOND_TRY_NODES:
             break  # the proxy ranked this one far ahead, or a second full mesh costs too much
+        if use_proxy and len(score) < len(variants):  # ranked the first alone: now the others
+            top = rank(len(variants))
+            decisive = False  # the proxy did not see this fold coming: its ranking of the rest is no verdict
+            queue = [kk for _, _, kk in top if kk not in meshed]
     if best is None:
         raise last_error
     bad, qmin, k, blocks, mesh, sj, ratio = best
