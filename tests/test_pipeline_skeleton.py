@@ -303,20 +303,23 @@ def test_vtu_and_msh_same_volume(gmsh_api, tmp_path):
 FAMILY = ["T_90", "sharp_Y_20", "ratio_0.3", "ratio_1", "straight_ahead_3_70", "out_of_plane"]
 
 
+@pytest.mark.parametrize("p,n_el", [(2, 2), (3, 1), (3, 4)])
 @pytest.mark.parametrize("key", FAMILY)
-def test_bifurcation_family(gmsh_api, tmp_path, key):
-    # the product's automatic path: block variants are tried until the mesh is valid
+def test_bifurcation_family(gmsh_api, tmp_path, monkeypatch, key, p, n_el):
+    # the product's automatic path: block variants are tried until the mesh is valid (untangling
+    # bounded to 10 s as in the SynthAorta matrix)
+    monkeypatch.setattr(pipeline, "UNTANGLE_SECONDS", 10.0)
     sk, surface, _ = surface_and_blocks(key)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        blocks, mesh, info = build_and_mesh(sk, surface, 2, 2)
+        blocks, mesh, info = build_and_mesh(sk, surface, p, n_el)
     assert_valid_conforming(blocks, n_caps=3, label=key)
 
     path = tmp_path / f"{key}.msh"
     write_msh(path, mesh, binary=True)
     q = gmsh_min_det_jac(gmsh_api, path)
-    print(f"{key}: block variant {info['variant']} of those tried {info['tried']}")
-    v_mesh = gmsh_volume(gmsh_api, path, 2)
+    print(f"{key} p={p} n_el={n_el}: block variant {info['variant']} of those tried {info['tried']}")
+    v_mesh = gmsh_volume(gmsh_api, path, p)
     v_blocks = checks.block_volume(blocks.vertices, blocks.hexes)
     f = polygon_factor(blocks)
     print(f"{key}: {blocks.n_blocks} blocks, volume blocks {v_blocks:.5g}, mesh {v_mesh:.5g}, "
