@@ -474,12 +474,7 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
                 r = radii[b] if end == 0 else radii[b][::-1]
                 r[:k] = r[k]
     atts = SB.locate(plan, P, paths) if plan is not None else []
-    for a in atts:  # a side branch keeps its own radius up to the junction
-        r = radii[a.side[0]]
-        if a.side[1] == 0:
-            r[0] = r[1]
-        else:
-            r[-1] = r[-2]
+    SB.keep_side_radii(atts, radii)
     lines = [Polyline(P[p], r) for p, r in zip(paths, radii)]
     for hub in hubs:  # a merged cluster's branches start inside it: no section before they leave it
         for slot, (b, end) in hub["branch_end"].items():
@@ -493,11 +488,7 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
 
     # --- clearance: distance from each junction to its branches' first sections
     clear = _junction_clearances(surface, lines, paths, jinfo, deg, opt)
-    for a in atts:
-        clear[a.side] = a.t_flare
-    chain_atts: dict[int, list] = {}
-    for a in atts:
-        chain_atts.setdefault(a.chain, []).append(a)
+    chain_atts = SB.flare_clearances(atts, clear)
     shared = _shared_positions(surface, lines, clear, opt)
 
     # --- sections along every branch
@@ -527,13 +518,7 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
     sec_pos = np.asarray(sec_pos)
     sec_nrm = np.asarray(sec_nrm)
     sec_rad = np.asarray(sec_rad)
-    for a in atts:  # an inclined side branch's first section leans towards the parent's wall
-        b, end = a.side
-        ids = branch_secs[b][0]
-        nb_sec = ids[1] if end == 0 else ids[-2] if len(ids) > 1 else None
-        sid = end_section[a.side]
-        sec_nrm[sid] = SB.tilted_normal(sec_nrm[sid], sec_nrm[a.secs[1]], a.u, sec_pos[sid], sec_rad[sid],
-                                        None if nb_sec is None else (sec_pos[nb_sec], sec_nrm[nb_sec]))
+    SB.tilt_first_sections(atts, branch_secs, end_section, sec_pos, sec_nrm, sec_rad)
     on_cap = np.zeros((len(sec_pos), 3))  # inward unit normal of sections lying on a cap, else 0
     for (b, end), sid in end_section.items():
         pt = int(paths[b][0] if end == 0 else paths[b][-1])
@@ -554,38 +539,25 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
             required[(b, end)] = e / np.linalg.norm(e)
 
     # --- frames along branches
-    for a in atts:  # the side branch's first section: e1 along the parent's axis
-        n = sec_nrm[end_section[a.side]]
-        lo, hi = sec_pos[a.secs[0]], sec_pos[a.secs[2]]
-        e = (hi - lo) - ((hi - lo) @ n) * n
-        required[a.side] = e / np.linalg.norm(e)
+    SB.side_axes(atts, required, end_section, sec_pos, sec_nrm)
     sec_e1 = np.zeros((ns, 3))
     for b, (ids, s) in enumerate(branch_secs):
         if b in chain_atts:
-            fixed = {}
-            for a in chain_atts[b]:
-                n = sec_nrm[a.secs[1]]
-                e = a.u - (a.u @ n) * n
-                fixed[a.local[1]] = e / np.linalg.norm(e)
             sec_e1[ids] = SB.chain_frames(sec_pos[ids], sec_nrm[ids], s, required.get((b, 0)),
-                                          required.get((b, 1)), fixed, _branch_frames)
+                                          required.get((b, 1)), SB.fixed_axes(chain_atts[b], sec_nrm),
+                                          _branch_frames)
         else:
             sec_e1[ids] = _branch_frames(sec_pos[ids], sec_nrm[ids], s, required.get((b, 0)), required.get((b, 1)))
     sec_e2 = np.cross(sec_nrm, sec_e1)
 
     # --- section vertices
     dirs = plane_dirs(sec_e1, sec_e2, T.WALL_ANGLES)
-    for a in atts:  # node k of the mid section looks into the opening: a dummy ray, set below
-        a.m_k = SB.opening_node(dirs[a.secs[1]], a.u)
-        a.dir_k = dirs[a.secs[1], a.m_k].copy()
-        dirs[a.secs[1], a.m_k] = dirs[a.secs[1], (a.m_k + 4) % 8]
+    SB.aim_opening_nodes(atts, dirs)
     walls = wall_points(surface, sec_pos, dirs, sec_rad, sec_nrm, on_cap)
     sec_v = np.empty((ns, T.N_SECTION, 3))
     sec_v[:, 9:] = walls
     sec_v[:, T.inner_id(0, 0)] = sec_pos
-    for a in atts:  # on the parent's virtual wall
-        sm = a.secs[1]
-        sec_v[sm, 9 + a.m_k] = sec_pos[sm] + SB.virtual_radius(sec_v[sm], sec_pos[sm], a.m_k) * a.dir_k
+    SB.place_virtual_walls(atts, sec_v, sec_pos)
     for k in range(9):
         if k == T.inner_id(0, 0):
             continue
@@ -643,14 +615,9 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
         keep = np.ones(len(H), dtype=bool)
         keep[np.concatenate(removed)] = False
         H, hb = H[keep], hb[keep]
-    if atts:  # folded attachment blocks: build again without those side branches
-        J = corner_jacobians(V, H)
-        flip = np.all(J < 0, axis=1)
-        ok = np.where(flip[:, None], -J, J).min(axis=1) > 0
-        first = len(jinfo) + 1
-        bad = {atts[-int(b) - first].X for b in np.unique(hb[~ok]) if -int(b) >= first}
-        if bad:
-            return bad
+    bad = SB.folded(atts, V, H, hb, len(jinfo) + 1)
+    if bad:  # folded attachment blocks: build again without those side branches
+        return bad
     H = _orient(V, H)
 
     # --- caps

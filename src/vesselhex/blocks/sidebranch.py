@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vesselhex.blocks import template as T
+from vesselhex.blocks.checks import corner_jacobians
 from vesselhex.blocks.frames import any_perpendicular, arclength
 from vesselhex.blocks.geometry import Polyline, branch_radii, plane_dirs, rays, wall_points
 
@@ -729,3 +730,82 @@ def removed_rows(a: Attachment, local: tuple, offset: int) -> np.ndarray:
     lo, mid, hi = local
     q = [4 + (a.m_k - 1) % 8, 4 + a.m_k]
     return np.array([offset + 12 * j + qq for j in (lo, mid) for qq in q], dtype=np.int64)
+
+
+# ---------------------------------------------------------------- build_blocks' hooks, in its order
+def keep_side_radii(atts: list, radii: list) -> None:
+    """A side branch keeps its own radius up to the junction (radii: per-branch arrays, in place)."""
+    for a in atts:
+        r = radii[a.side[0]]
+        if a.side[1] == 0:
+            r[0] = r[1]
+        else:
+            r[-1] = r[-2]
+
+
+def flare_clearances(atts: list, clear: dict) -> dict:
+    """Each side branch's first section at the flare's end (clear: {(branch, end): arc length}, in
+    place); returns {chain branch: its attachments}."""
+    chain_atts: dict[int, list] = {}
+    for a in atts:
+        clear[a.side] = a.t_flare
+        chain_atts.setdefault(a.chain, []).append(a)
+    return chain_atts
+
+
+def tilt_first_sections(atts: list, branch_secs: list, end_section: dict, sec_pos, sec_nrm, sec_rad) -> None:
+    """An inclined side branch's first section leans towards the parent's wall (sec_nrm in place)."""
+    for a in atts:
+        b, end = a.side
+        ids = branch_secs[b][0]
+        nb_sec = ids[1] if end == 0 else ids[-2] if len(ids) > 1 else None
+        sid = end_section[a.side]
+        sec_nrm[sid] = tilted_normal(sec_nrm[sid], sec_nrm[a.secs[1]], a.u, sec_pos[sid], sec_rad[sid],
+                                     None if nb_sec is None else (sec_pos[nb_sec], sec_nrm[nb_sec]))
+
+
+def side_axes(atts: list, required: dict, end_section: dict, sec_pos, sec_nrm) -> None:
+    """The side branch's first section has e1 along the parent's axis (required: {(branch, end):
+    unit e1}, in place)."""
+    for a in atts:
+        n = sec_nrm[end_section[a.side]]
+        lo, hi = sec_pos[a.secs[0]], sec_pos[a.secs[2]]
+        e = (hi - lo) - ((hi - lo) @ n) * n
+        required[a.side] = e / np.linalg.norm(e)
+
+
+def fixed_axes(atts: list, sec_nrm) -> dict:
+    """{local section index in the chain: unit e1}: each mid section's e1 points at its side branch."""
+    fixed = {}
+    for a in atts:
+        n = sec_nrm[a.secs[1]]
+        e = a.u - (a.u @ n) * n
+        fixed[a.local[1]] = e / np.linalg.norm(e)
+    return fixed
+
+
+def aim_opening_nodes(atts: list, dirs: np.ndarray) -> None:
+    """Node k of each mid section looks into the opening (a.m_k, a.dir_k); its ray in dirs (in
+    place) is a dummy, the node is set by place_virtual_walls."""
+    for a in atts:
+        a.m_k = opening_node(dirs[a.secs[1]], a.u)
+        a.dir_k = dirs[a.secs[1], a.m_k].copy()
+        dirs[a.secs[1], a.m_k] = dirs[a.secs[1], (a.m_k + 4) % 8]
+
+
+def place_virtual_walls(atts: list, sec_v: np.ndarray, sec_pos) -> None:
+    """Node k of each mid section on the parent's virtual wall across the opening (sec_v in place)."""
+    for a in atts:
+        sm = a.secs[1]
+        sec_v[sm, 9 + a.m_k] = sec_pos[sm] + virtual_radius(sec_v[sm], sec_pos[sm], a.m_k) * a.dir_k
+
+
+def folded(atts: list, V: np.ndarray, H: np.ndarray, hb: np.ndarray, first: int) -> set:
+    """Junction points X of the attachments with a folded block (attachment i's blocks have
+    block_branch -(first + i)); corner Jacobians all negative count as merely inverted."""
+    if not atts:
+        return set()
+    J = corner_jacobians(V, H)
+    flip = np.all(J < 0, axis=1)
+    ok = np.where(flip[:, None], -J, J).min(axis=1) > 0
+    return {atts[-int(b) - first].X for b in np.unique(hb[~ok]) if -int(b) >= first}
