@@ -458,7 +458,7 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
     plan = SB.plan_attachments(sk, paths, surface, opt, exclude) if opt.attach > 0 else None
     if plan is not None:
         paths = plan.paths
-    P, R, deg, paths, hubs = _hubs(SB._DegreeView(sk, plan.degree) if plan else sk, paths, opt)
+    P, R, deg, paths, hubs = _hubs(SB.DegreeView(sk, plan.degree) if plan else sk, paths, opt)
     P, R, deg = _advance_sharp_junctions(P, R, deg, paths, hubs, surface, opt)
     P, R, deg = _offset_side_junctions(P, R, deg, paths, hubs, opt)
     radii = [branch_radii(R, p, deg) for p in paths]

@@ -86,7 +86,7 @@ class Plan:
     atts: list
 
 
-class _DegreeView:
+class DegreeView:
     """A skeleton seen with some junctions made ordinary points of their parent chain."""
 
     def __init__(self, sk, degree):
