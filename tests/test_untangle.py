@@ -113,20 +113,35 @@ def test_quality_report_counts_what_gmsh_calls_folded(gmsh_api, tmp_path, capsys
     assert quality_report(ok)["det_jacobian_bound"]["n_not_positive"] == 0
 
 
-@pytest.mark.parametrize("p", [1, 2])
-def test_untangle_slides_wall_nodes_along_the_surface(gmsh_api, tmp_path, p):
-    # a wall node moved along the wall past its neighbour folds wall elements: with the wall fixed
-    # nothing can repair them; sliding wall nodes (projected back) can, caps stay put
+def cylinder_mesh(p: int, n_el: int) -> tuple:
+    """(convolution surface, mesh, wall nodes, cap nodes) of a straight tube, radius 1, length 6."""
     from vesselhex.implicit.convolution import ConvolutionSurface
-    from vesselhex.mesh.untangle import untangle, untangle_linear
     from vesselhex.pipeline import DEFAULT_LEVEL, mesh_skeleton
     from vesselhex.skeleton import synthetic as S
 
     sk = S.straight(radius=1.0, length=6.0)
     surf = ConvolutionSurface(sk, level=DEFAULT_LEVEL)
-    m = mesh_skeleton(sk, order=p, n_el=3 if p == 1 else 2).mesh
-    wall = np.unique(m.bfaces[m.bface_tag == 1])
-    caps = np.unique(m.bfaces[m.bface_tag >= 2])
+    m = mesh_skeleton(sk, order=p, n_el=n_el).mesh
+    return surf, m, np.unique(m.bfaces[m.bface_tag == 1]), np.unique(m.bfaces[m.bface_tag >= 2])
+
+
+def assert_untangled_sliding(api, path, m, surf, wall, caps, X0) -> None:
+    """untangle with the wall sliding: gmsh-valid, wall nodes on the surface, caps unmoved."""
+    rep = untangle(m, surface=surf)
+    q = gmsh_min_det_jac(api, m, path)
+    assert rep["after"] == 0 and np.all(q > 0), (rep, q.min())
+    v = np.abs(surf.value(m.points[wall])) / np.linalg.norm(surf.gradient(m.points[wall]), axis=1)
+    assert v.max() <= 1e-6
+    assert np.array_equal(m.points[caps], X0[caps])
+
+
+@pytest.mark.parametrize("p", [1, 2])
+def test_untangle_slides_wall_nodes_along_the_surface(gmsh_api, tmp_path, p):
+    # a wall node moved along the wall past its neighbour folds wall elements: with the wall fixed
+    # nothing can repair them; sliding wall nodes (projected back) can, caps stay put
+    from vesselhex.mesh.untangle import untangle_linear
+
+    surf, m, wall, caps = cylinder_mesh(p, 3 if p == 1 else 2)
     side = np.setdiff1d(wall, caps)
     z = m.points[side, 2]
     k = side[np.argmin(np.abs(z - 3.0) + 10 * (np.linalg.norm(m.points[side, :2], axis=1) < 0.99))]
@@ -139,12 +154,7 @@ def test_untangle_slides_wall_nodes_along_the_surface(gmsh_api, tmp_path, p):
     fixed = untangle_linear(m)
     assert fixed["after"] >= 1  # the wall alone is folded
     m.points[:] = X0
-    rep = untangle(m, surface=surf)
-    q = gmsh_min_det_jac(gmsh_api, m, tmp_path / "after.msh")
-    assert rep["after"] == 0 and np.all(q > 0), (rep, q.min())
-    v = np.abs(surf.value(m.points[wall])) / np.linalg.norm(surf.gradient(m.points[wall]), axis=1)
-    assert v.max() <= 1e-6
-    assert np.array_equal(m.points[caps], X0[caps])
+    assert_untangled_sliding(gmsh_api, tmp_path / "after.msh", m, surf, wall, caps, X0)
 
 
 @pytest.mark.parametrize("p", [2, 3])
@@ -153,16 +163,9 @@ def test_curved_untangling_slides_the_wall_where_the_wall_face_itself_folds(gmsh
     # 1/p): the node lattice stays valid, but the edge's Lagrange curve stops and runs backwards
     # near the corner, so det J = 0 on it whatever the interior nodes do; sliding wall nodes
     # (projected back) repairs it
-    from vesselhex.implicit.convolution import ConvolutionSurface
-    from vesselhex.mesh.untangle import untangle, untangle_linear
-    from vesselhex.pipeline import DEFAULT_LEVEL, mesh_skeleton
-    from vesselhex.skeleton import synthetic as S
+    from vesselhex.mesh.untangle import untangle_linear
 
-    sk = S.straight(radius=1.0, length=6.0)
-    surf = ConvolutionSurface(sk, level=DEFAULT_LEVEL)
-    m = mesh_skeleton(sk, order=p, n_el=2).mesh
-    wall = np.unique(m.bfaces[m.bface_tag == 1])
-    caps = np.unique(m.bfaces[m.bface_tag >= 2])
+    surf, m, wall, caps = cylinder_mesh(p, 2)
     F = m.bfaces[m.bface_tag == 1].reshape(-1, p + 1, p + 1)
     f = int(np.argmin(np.abs(m.points[F[:, 0, 0], 2] - 3.0)))
     edge = F[f, 0, :] if abs(m.points[F[f, 0, p], 2] - m.points[F[f, 0, 0], 2]) > 1e-3 else F[f, :, 0]
@@ -174,12 +177,7 @@ def test_curved_untangling_slides_the_wall_where_the_wall_face_itself_folds(gmsh
     assert untangle_linear(m)["before"] == 0  # the lattice is not folded
     assert untangle(m)["after"] >= 1  # the wall fixed: nothing can repair it
     m.points[:] = X0
-    rep = untangle(m, surface=surf)
-    q = gmsh_min_det_jac(gmsh_api, m, tmp_path / "after.msh")
-    assert rep["after"] == 0 and np.all(q > 0), (rep, q.min())
-    v = np.abs(surf.value(m.points[wall])) / np.linalg.norm(surf.gradient(m.points[wall]), axis=1)
-    assert v.max() <= 1e-6
-    assert np.array_equal(m.points[caps], X0[caps])
+    assert_untangled_sliding(gmsh_api, tmp_path / "after.msh", m, surf, wall, caps, X0)
 
 
 def test_linear_hex_positive_at_its_corners_can_fold_inside(gmsh_api, tmp_path):
