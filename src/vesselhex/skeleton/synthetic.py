@@ -83,3 +83,87 @@ def aortic_arch(scale: float = 1.0) -> Skeleton:
     P = np.asarray(pts) * scale
     names = {0: "inlet"}
     return Skeleton(points=P, radii=np.asarray(rad) * scale, edges=np.asarray(edges, dtype=np.int64), names=names)
+
+
+
+def vessel_tree(generations: int = 6, seed: int = 0, radius: float = 3.0, length: float = 40.0,
+                taper: float = 0.8, shrink: float = 0.85, spread: float = 35.0, points_per_branch: int = 6,
+                clearance: float = 1.5, tries: int = 12) -> Skeleton:
+    """A random binary tree of tapering vessels that keep clear of each other.
+
+    The root runs along +z from the origin with `radius` and `length`; each branch ends with
+    taper x its start radius and has two daughters, each leaving at `spread` deg from it in a
+    random direction, shrink x its length, starting with its end radius, for `generations`
+    generations (at most 2^generations - 1 branches). A daughter is kept only if it stays
+    clearance x (sum of radii) away from every vessel outside the ball of 2 clearance x its start
+    radius around its junction; up to `tries` directions are drawn, else that daughter is left
+    out (its parent then continues as a plain vessel or ends). Lengths in the units of radius
+    and length; points_per_branch skeleton points per branch (its first shared with the parent)."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    pts, rad, edges = [np.zeros(3)], [float(radius)], []
+    probes: list[tuple[np.ndarray, np.ndarray]] = []  # dense samples (x, r) of each kept vessel
+    cos_s, sin_s = np.cos(np.radians(spread)), np.sin(np.radians(spread))
+
+    def samples(a, d, L, r0):
+        n = max(8, int(np.ceil(2.0 * L / (taper * r0))))
+        u = np.linspace(0.0, 1.0, n)[1:, None]
+        return a + u * L * d, r0 * (1.0 + u[:, 0] * (taper - 1.0))
+
+    def clear(a, d, L, r0):
+        xs, rs = samples(a, d, L, r0)
+        keep = np.linalg.norm(xs - a, axis=1) >= 2.0 * clearance * r0
+        xs, rs = xs[keep], rs[keep]
+        if not xs.size:
+            return True
+        for X, Rx, tree in index():
+            if tree is None:  # the few vessels added since the last k-d tree: all pairs
+                dist = np.linalg.norm(xs[:, None] - X[None], axis=2)
+                hits = dist < clearance * (rs[:, None] + Rx[None])
+                if np.any(hits & (np.linalg.norm(X - a, axis=1) >= 2.0 * clearance * r0)[None]):
+                    return False
+                continue
+            pairs = cKDTree(xs).sparse_distance_matrix(tree, clearance * (rs.max() + r_max), output_type="ndarray")
+            i, j, dist = pairs["i"], pairs["j"], pairs["v"]
+            if np.any((dist < clearance * (rs[i] + Rx[j])) & (np.linalg.norm(X[j] - a, axis=1) >= 2.0 * clearance * r0)):
+                return False
+        return True
+
+    indexed = [0, None]  # probes[:indexed[0]] are in the k-d tree indexed[1] = (X, R, tree)
+    r_max = float(radius)
+
+    def index():
+        if len(probes) - indexed[0] > 16:
+            X = np.concatenate([p[0] for p in probes])
+            R = np.concatenate([p[1] for p in probes])
+            indexed[:] = [len(probes), (X, R, cKDTree(X))]
+        out = [indexed[1]] if indexed[1] is not None else []
+        if len(probes) > indexed[0]:
+            out.append((np.concatenate([p[0] for p in probes[indexed[0]:]]),
+                        np.concatenate([p[1] for p in probes[indexed[0]:]]), None))
+        return out
+
+    queue = [(0, np.array([0.0, 0.0, 1.0]), float(length), float(radius), 0)]
+    probes.append(samples(pts[0], queue[0][1], queue[0][2], queue[0][3]))
+    while queue:
+        start, d, L, r0, gen = queue.pop(0)
+        prev = start
+        for u in np.linspace(0.0, 1.0, points_per_branch)[1:]:
+            pts.append(pts[start] + u * L * d)
+            rad.append(r0 * (1.0 + u * (taper - 1.0)))
+            edges.append((prev, len(pts) - 1))
+            prev = len(pts) - 1
+        if gen + 1 >= generations:
+            continue
+        end, r_end = pts[prev], r0 * taper
+        for _ in range(2):  # against every vessel kept so far, queued ones too
+            for _ in range(tries):
+                perp = np.cross(d, rng.normal(size=3))
+                perp /= np.linalg.norm(perp)
+                nd = cos_s * d + sin_s * perp
+                if clear(end, nd, shrink * L, r_end):
+                    probes.append(samples(end, nd, shrink * L, r_end))
+                    queue.append((prev, nd, shrink * L, r_end, gen + 1))
+                    break
+    return Skeleton(points=np.asarray(pts), radii=np.asarray(rad), edges=np.asarray(edges, dtype=np.int64))

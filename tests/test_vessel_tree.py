@@ -1,0 +1,75 @@
+"""The synthetic vessel tree (skeleton.synthetic.vessel_tree): a valid tree whose vessels keep
+clear of each other, and a mesh of it that gmsh calls valid."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from vesselhex.blocks.build import branch_paths
+from vesselhex.io.msh import write_msh
+from vesselhex.pipeline import mesh_skeleton
+from vesselhex.skeleton.synthetic import vessel_tree
+from vesselhex.skeleton.validate import validate
+
+
+def test_tree_is_valid_reproducible_and_tapers():
+    a, b, c = vessel_tree(7, seed=3), vessel_tree(7, seed=3), vessel_tree(7, seed=4)
+    validate(a)  # one component, no cycle, degree <= 3, positive radii
+    assert np.array_equal(a.points, b.points) and np.array_equal(a.edges, b.edges)
+    assert a.points.shape != c.points.shape or not np.allclose(a.points, c.points)
+    deg = a.degree()
+    n_j = int(np.count_nonzero(deg == 3))
+    assert 20 <= n_j <= 2 ** 6 - 1 and np.count_nonzero(deg == 1) == n_j + 2  # root + leaves
+    for e in a.edges:  # radii never grow away from the root (point ids increase along each branch)
+        assert a.radii[max(e)] <= a.radii[min(e)] + 1e-12
+
+
+def test_vessels_keep_clear_of_each_other():
+    # independent check on the skeleton: points of two different branches closer than
+    # clearance x (sum of radii) only inside the ball around either branch's first point (its
+    # junction) where the generator lets siblings and parent meet
+    clearance = 1.5
+    sk = vessel_tree(8, seed=1, clearance=clearance)
+    P, R = sk.points, sk.radii
+    paths = branch_paths(sk)
+    t = np.linspace(0.0, 1.0, 6)[:-1]
+    xs, rs, br = [], [], []
+    for k, p in enumerate(paths):
+        a, b = P[p[:-1]], P[p[1:]]
+        xs.append((a[:, None] * (1 - t[:, None]) + b[:, None] * t[:, None]).reshape(-1, 3))
+        rs.append((R[p[:-1], None] * (1 - t) + R[p[1:], None] * t).ravel())
+        br.append(np.full(len(xs[-1]), k))
+    X, Rx, B = np.concatenate(xs), np.concatenate(rs), np.concatenate(br)
+    start = np.array([P[p[0]] for p in paths])
+    r0 = np.array([R[p[0]] for p in paths])
+    from scipy.spatial import cKDTree
+
+    i, j = cKDTree(X).query_pairs(clearance * 2 * Rx.max(), output_type="ndarray").T
+    other = B[i] != B[j]
+    close = np.linalg.norm(X[i] - X[j], axis=1) < 0.95 * clearance * (Rx[i] + Rx[j])
+
+    def in_ball(x, b):
+        return np.linalg.norm(x - start[b], axis=1) < 2 * clearance * r0[b]
+
+    exempt = in_ball(X[i], B[i]) | in_ball(X[j], B[i]) | in_ball(X[i], B[j]) | in_ball(X[j], B[j])
+    bad = other & close & ~exempt
+    assert not bad.any(), f"{bad.sum()} close point pairs, first at {X[i[bad][0]]}"
+
+
+def test_tree_meshes_valid_in_gmsh(gmsh_api, tmp_path):
+    sk = vessel_tree(5, seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = mesh_skeleton(sk, order=2, n_el=2)
+    assert len(r.mesh.tag_names) == 1 + np.count_nonzero(sk.degree() == 1)  # wall + one cap per terminal
+    path = tmp_path / "tree.msh"
+    write_msh(path, r.mesh, binary=True)
+    gmsh_api.clear()
+    gmsh_api.open(str(path))
+    types, _, _ = gmsh_api.model.mesh.getElements(3)
+    tags = np.asarray(gmsh_api.model.mesh.getElementsByType(int(types[0]))[0])
+    q = np.asarray(gmsh_api.model.mesh.getElementQualities(tags, "minDetJac"))
+    print(f"vessel tree, 5 generations: {r.blocks.n_blocks} blocks, {q.size} elements, min minDetJac {q.min():.3g}")
+    assert q.size == r.mesh.n_cells and np.all(q > 0), f"{np.count_nonzero(q <= 0)} invalid"
