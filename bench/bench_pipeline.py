@@ -8,7 +8,9 @@ With --auto the product's automatic path is timed (pipeline.build_and_mesh: bloc
 on a cheap proxy, validity checks, untangling where the mesh folds), as `vesselhex mesh` runs it;
 "blocks" and "mesh" then add up every variant tried.
 
-Run: .venv/bin/python bench/bench_pipeline.py [--configs 1x8,3x12] [--case 1] [--arch] [--auto] [--keep DIR]
+--tree G meshes a synthetic tree of G generations of clear-standing tapering vessels (scale).
+
+Run: .venv/bin/python bench/bench_pipeline.py [--configs 1x8,3x12] [--case 1] [--arch] [--tree G] [--auto] [--keep DIR]
 """
 from __future__ import annotations
 
@@ -60,7 +62,10 @@ def worker(source: str, order: int, n_el: int, out_dir: Path, auto: bool = False
     from vesselhex.skeleton.synthetic import aortic_arch
 
     t_import = time.perf_counter() - t_start
-    sk = stage("read", lambda: aortic_arch() if source == "arch" else read_skeleton(source))
+    from vesselhex.skeleton.synthetic import vessel_tree
+
+    sk = stage("read", lambda: aortic_arch() if source == "arch" else
+               vessel_tree(int(source[5:])) if source.startswith("tree:") else read_skeleton(source))
     surface = stage("surface", lambda: ConvolutionSurface(sk, level=DEFAULT_LEVEL))
     if auto:
         from vesselhex.pipeline import Timer, build_and_mesh
@@ -170,12 +175,17 @@ def main() -> None:
     ap.add_argument("--configs", default="1x8,3x12", help="comma list of ORDERxN_EL (default 1x8,3x12)")
     ap.add_argument("--case", type=int, default=1, help="SynthAorta case (default 1)")
     ap.add_argument("--arch", action="store_true", help="use the built-in aortic arch skeleton")
+    ap.add_argument("--tree", type=int, default=0, metavar="G",
+                    help="use a synthetic vessel tree of G generations (skeleton.synthetic.vessel_tree; "
+                         "10: 925 branches, 11: 1,819)")
     ap.add_argument("--auto", action="store_true",
                     help="time the automatic path (block variants, validity, untangling) as the CLI runs it")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the written files in DIR")
     args = ap.parse_args()
     skel = DATA / "synthaorta" / "skeletons" / f"SkeletonNodes_{args.case}.bin"
-    if args.arch:
+    if args.tree:
+        source, label = f"tree:{args.tree}", f"vessel_tree({args.tree}), {2 ** args.tree - 1} branches at most"
+    elif args.arch:
         source, label = "arch", "built-in aortic_arch skeleton"
     elif skel.exists():
         source, label = str(skel), f"SynthAorta case {args.case}"

@@ -347,3 +347,20 @@ def test_variant_valid_on_the_proxy_but_folded_at_full_resolution_gets_a_second_
     write_msh(path, mesh, binary=True)
     q = gmsh_min_det_jac(gmsh_api, path)
     assert info["variant"] == 2 and np.all(q > 0), describe_bad(q, mesh, blocks)
+
+
+def test_large_block_structures_are_meshed_as_built(monkeypatch):
+    # above SINGLE_VARIANT_BLOCKS blocks no other variant is built or ranked: folds go to the
+    # untangling (here the ratio-0.3 bifurcation, whose first variant folds at p=3 n_el=4)
+    monkeypatch.setattr(pipeline, "SINGLE_VARIANT_BLOCKS", 100)
+    monkeypatch.setattr(pipeline, "UNTANGLE_SECONDS", 0.0)
+    calls = []
+    real = pipeline.build_blocks
+    monkeypatch.setattr(pipeline, "build_blocks", lambda *a, **k: calls.append(1) or real(*a, **k))
+    sk = S.bifurcation(35, 35, 1.0, 0.3, 0.3)
+    surface = ConvolutionSurface(sk, level=pipeline.DEFAULT_LEVEL)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        blocks, _, info = build_and_mesh(sk, surface, 3, 4)
+    assert blocks.n_blocks > 100
+    assert len(calls) == 1 and info["variant"] == 0 and info["proxy"] == [] and len(info["tried"]) == 1, info

@@ -37,6 +37,10 @@ FULL_TRIES = 2  # ... and at most this many are meshed at the requested order an
 # fewer sampled folds once in 13 (case 3 p2n2: 13 vs 15, the same 15 not proven valid) and more
 # in 10, while at p=3 n_el=12 it costs as much again as the first (~10 s)
 SECOND_TRY_NODES = 2_000_000  # a second full mesh only below this many nodes of the first
+SINGLE_VARIANT_BLOCKS = 20_000  # larger block structures are meshed as built (no other variant):
+# variants are global switches, each costing a rebuild, while folds there are few and local
+# (vessel_tree(11), 1,819 branches, 339k blocks, p=2 n_el=2: ranking the variants took 100 s of
+# a 205 s run and kept the first; untangling its 10 folds took 2.6 s)
 PROXY_DECISIVE = (2.0, 2)  # (factor, margin): second proxy folds > factor * first + margin is decisive
 DEFAULT_LEVEL = 0.25  # convolution iso-value: kernel support 1.5 radii, little blending between branches
 
@@ -210,6 +214,8 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     # rank the variants on a cheap mesh (linear, PROXY_N_EL elements per block edge), the first
     # alone when it is valid there; mesh at the requested resolution the most promising ones. When
     # that folds, the others are ranked too and the next best is meshed (while the mesh is small)
+    if len(variants) > 1 and build(0) is not None and built[0].n_blocks > SINGLE_VARIANT_BLOCKS:
+        variants, use_proxy = variants[:1], False  # large: a fold is local, the untangling's job
     top = []
     if use_proxy:
         top = rank(1)
