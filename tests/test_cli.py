@@ -225,3 +225,20 @@ def test_demo_files_read_by_gmsh_and_vtk(tmp_path, capsys):
     assert ug.GetCellData().GetArray("scaled_jacobian") is not None
     print(f"demo p=3 n_el=2: {n_cells} elements, gmsh minDetJac min {q.min():.4g}, {(q <= 0).sum()} invalid")
     assert np.all(q > 0), f"demo mesh: {(q <= 0).sum()} of {q.size} elements with minDetJac <= 0"
+
+
+def test_summary_of_a_tree_names_its_groups_briefly(tmp_path, capsys):
+    # a tree's dozens of outlets: the summary line says how many groups and the last name; the
+    # .msh and --json keep every one
+    from vesselhex.skeleton.readers import write_skeleton_json
+    from vesselhex.skeleton.synthetic import vessel_tree
+
+    sk = vessel_tree(5, seed=0)
+    n_caps = int(np.count_nonzero(sk.degree() == 1))
+    src = tmp_path / "tree.json"
+    write_skeleton_json(src, sk)
+    assert main(["mesh", str(src), "-p", "1", "-n", "1", "-o", str(tmp_path / "t.msh")]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("groups"))
+    assert line.endswith(f"outlet_{n_caps - 1} ({n_caps + 1} groups)") and len(line) < 160, line
+    assert main(["mesh", str(src), "-p", "1", "-n", "1", "-o", str(tmp_path / "t.msh"), "--json"]) == 0
+    assert len(json.loads(capsys.readouterr().out)["groups"]["boundary"]) == n_caps + 1

@@ -70,6 +70,13 @@ def _fmt_quality(s: dict) -> str:
             f"invalid (<= 0) {s['n_invalid']}")
 
 
+def _names(names: list[str], most: int = 8) -> str:
+    """Group names joined by commas; a long list (a tree's outlets) shortened in its middle."""
+    if len(names) <= most:
+        return ", ".join(names)
+    return ", ".join(names[:most - 2]) + f", ... {names[-1]} ({len(names)} groups)"
+
+
 def print_summary(con: Console, summary: dict, outputs: list[str]) -> None:
     sj = summary["scaled_jacobian"]
     lines = [
@@ -81,8 +88,8 @@ def print_summary(con: Console, summary: dict, outputs: list[str]) -> None:
         *([f"det J bound       {summary['n_not_proven_valid']} element(s) not proven valid "
            "(Bezier lower bound of det J <= 0, gmsh's minDetJac criterion)"]
           if summary.get("n_not_proven_valid") else []),
-        "groups    volume: " + ", ".join(summary["groups"]["volume"])
-        + "; boundary: " + ", ".join(summary["groups"]["boundary"]),
+        "groups    volume: " + _names(summary["groups"]["volume"])
+        + "; boundary: " + _names(summary["groups"]["boundary"]),
         "time      " + "  ".join(f"{k} {v:.2f}s" for k, v in summary["timings_s"].items())
         + f"  (total {sum(summary['timings_s'].values()):.2f}s, peak memory {summary['peak_memory_mb']:.0f} MB)",
     ]
