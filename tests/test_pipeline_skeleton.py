@@ -382,9 +382,10 @@ def _skeleton_from_directions(dirs, lengths, radius: float, n: int = 6):
 
 def test_block_structure_does_not_depend_on_orientation():
     # a mildly out-of-plane Y (daughters 55 deg apart, 145 deg from the parent) taken from a
-    # vessel_tree junction: with 8 clean-section rays one of its first sections stood 0.3 r off
-    # where it stands in rotated coordinates (min scaled Jacobian 0.03 at p=1 n_el=2, against
-    # 0.24); with 16 (blocks.build.CLEAN_RAYS) the structure is the same in every orientation
+    # vessel_tree junction: with 8 clean-section rays one of its first sections stood 0.3 r off where it
+    # stands in rotated coordinates (min scaled Jacobian 0.03 at p=1
+    # n_el=2 against 0.24); with 16 (blocks.build.CLEAN_RAYS) the structure is the same in every
+    # orientation
     from scipy.spatial.transform import Rotation
 
     dirs = np.array([[-0.807, -0.588, 0.053], [0.346, 0.893, -0.29], [0.872, 0.155, -0.465]])
