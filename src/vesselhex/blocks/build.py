@@ -799,9 +799,6 @@ def _branch_frames(pos, nrm, s, a0, a1) -> np.ndarray:
     return e1
 
 
-CLEAN_RAYS = 16  # rays of the clean-section test
-
-
 def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
     """Distance from each junction along each of its branches to the branch's first section."""
     out = {}
@@ -860,11 +857,10 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
     cen, nrm, rad, owner = map(np.concatenate, (cen, nrm, rad, owner))
     e1 = np.array([any_perpendicular(n) for n in nrm])
     e2 = np.cross(nrm, e1)
-    angles = np.arange(CLEAN_RAYS) * (2 * np.pi / CLEAN_RAYS)
-    dirs = plane_dirs(e1, e2, angles)
-    o = np.repeat(cen, CLEAN_RAYS, axis=0)
-    t, hit = rays(surface, o, dirs.reshape(-1, 3), np.repeat(2.5 * rad, CLEAN_RAYS))
-    ratio = np.where(hit, t / np.repeat(rad, CLEAN_RAYS), np.inf).reshape(-1, CLEAN_RAYS)
+    dirs = plane_dirs(e1, e2, T.WALL_ANGLES)
+    o = np.repeat(cen, 8, axis=0)
+    t, hit = rays(surface, o, dirs.reshape(-1, 3), np.repeat(2.5 * rad, 8))
+    ratio = np.where(hit, t / np.repeat(rad, 8), np.inf).reshape(-1, 8)
     bad = np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1)
     limit = np.log(opt.clean_ratio)
     for q, (key, pl, rev, ts, r_i, tmax) in enumerate(queries):
