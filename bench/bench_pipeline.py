@@ -177,7 +177,7 @@ def main() -> None:
     ap.add_argument("--arch", action="store_true", help="use the built-in aortic arch skeleton")
     ap.add_argument("--tree", type=int, default=0, metavar="G",
                     help="use a synthetic vessel tree of G generations (skeleton.synthetic.vessel_tree; "
-                         "10: 925 branches, 11: 1,819)")
+                         "10: 923 branches, 11: 1,817)")
     ap.add_argument("--auto", action="store_true",
                     help="time the automatic path (block variants, validity, untangling) as the CLI runs it")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the written files in DIR")

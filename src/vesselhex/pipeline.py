@@ -39,7 +39,7 @@ FULL_TRIES = 2  # ... and at most this many are meshed at the requested order an
 SECOND_TRY_NODES = 2_000_000  # a second full mesh only below this many nodes of the first
 SINGLE_VARIANT_BLOCKS = 20_000  # larger block structures are meshed as built (no other variant):
 # variants are global switches, each costing a rebuild, while folds there are few and local
-# (vessel_tree(11), 1,819 branches, 339k blocks, p=2 n_el=2: ranking the variants took 100 s of
+# (vessel_tree(11), 1,817 branches, 339k blocks, p=2 n_el=2: ranking the variants took 100 s of
 # a 205 s run and kept the first; untangling its 10 folds took 2.6 s)
 PROXY_DECISIVE = (2.0, 2)  # (factor, margin): second proxy folds > factor * first + margin is decisive
 DEFAULT_LEVEL = 0.25  # convolution iso-value: kernel support 1.5 radii, little blending between branches
