@@ -364,3 +364,40 @@ def test_large_block_structures_are_meshed_as_built(monkeypatch):
         blocks, _, info = build_and_mesh(sk, surface, 3, 4)
     assert blocks.n_blocks > 100
     assert len(calls) == 1 and info["variant"] == 0 and info["proxy"] == [] and len(info["tried"]) == 1, info
+
+
+def _skeleton_from_directions(dirs, lengths, radius: float, n: int = 6):
+    """A bifurcation at the origin: three straight branches along unit dirs (3, 3)."""
+    from vesselhex.skeleton.graph import Skeleton
+
+    pts, edges = [np.zeros(3)], []
+    for d, L in zip(dirs, lengths):
+        prev = 0
+        for t in np.linspace(0, 1, n)[1:]:
+            pts.append(t * L * np.asarray(d))
+            edges.append((prev, len(pts) - 1))
+            prev = len(pts) - 1
+    return Skeleton(points=np.array(pts), radii=np.full(len(pts), radius), edges=np.array(edges))
+
+
+def test_block_structure_does_not_depend_on_orientation():
+    # a mildly out-of-plane Y (daughters 55 deg apart, 145 deg from the parent) taken from a
+    # vessel_tree junction: when the clean-section rays stood in an arbitrary frame
+    # (any_perpendicular), one of its first sections stood 0.3 r off where it stands in rotated
+    # coordinates (min scaled Jacobian 0.03 at p=1 n_el=2, against 0.24); the rays now start
+    # from the junction's line d, and the structure is the same in every orientation
+    from scipy.spatial.transform import Rotation
+
+    dirs = np.array([[-0.807, -0.588, 0.053], [0.346, 0.893, -0.29], [0.872, 0.155, -0.465]])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    sk = _skeleton_from_directions(dirs, (12.8, 10.9, 10.9), 0.5)
+    surface = ConvolutionSurface(sk, level=DEFAULT_LEVEL)
+    blocks = build_blocks(sk, surface)
+    q = Q.scaled_jacobian(generate_mesh(blocks, surface, order=1, n_el=2))
+    for seed in range(3):
+        R = Rotation.random(random_state=seed).as_matrix()
+        skr = _skeleton_from_directions(dirs @ R.T, (12.8, 10.9, 10.9), 0.5)
+        br = build_blocks(skr, ConvolutionSurface(skr, level=DEFAULT_LEVEL))
+        assert np.array_equal(br.hexes, blocks.hexes)
+        np.testing.assert_allclose(br.vertices @ R, blocks.vertices, atol=1e-9)
+    assert q.min() >= 0.2, q.min()

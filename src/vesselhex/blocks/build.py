@@ -799,6 +799,9 @@ def _branch_frames(pos, nrm, s, a0, a1) -> np.ndarray:
     return e1
 
 
+CLEAN_RAYS = 16  # rays of the clean-section test
+
+
 def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
     """Distance from each junction along each of its branches to the branch's first section."""
     out = {}
@@ -843,27 +846,39 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
             t0 = min(max(0.5 * r_i + inside, geo), tmax)
             step = max(0.15 * r_i, (tmax - t0) / 60.0)
             ts = np.unique(np.clip(t0 + step * np.arange(61), None, tmax))
-            queries.append(((b, end), pl, end == 1, ts, r_i, tmax))
+            queries.append(((b, end), pl, end == 1, ts, r_i, tmax, info["d"]))
     if not queries:
         return out
-    cen, nrm, rad, owner = [], [], [], []
-    for q, (key, pl, rev, ts, r_i, tmax) in enumerate(queries):
+    cen, nrm, rad, owner, ref = [], [], [], [], []
+    for q, (key, pl, rev, ts, r_i, tmax, d) in enumerate(queries):
         tt = pl.length - ts if rev else ts
         pos, rr, tan = pl.at(tt)
         cen.append(pos)
         nrm.append(tan)
         rad.append(rr)
         owner.append(np.full(len(ts), q))
-    cen, nrm, rad, owner = map(np.concatenate, (cen, nrm, rad, owner))
-    e1 = np.array([any_perpendicular(n) for n in nrm])
+        ref.append(np.repeat(d[None], len(ts), axis=0))
+    cen, nrm, rad, owner, ref = map(np.concatenate, (cen, nrm, rad, owner, ref))
+    # CLEAN_RAYS rays from the junction's line d (in the section plane): the test is blind to the
+    # skeleton's orientation. Ray lengths are compared with their own median, not the skeleton
+    # radius (the inscribed one), so that an oval lumen is clean while two merging ones are not
+    e1 = ref - np.einsum("ij,ij->i", ref, nrm)[:, None] * nrm
+    norm = np.linalg.norm(e1, axis=1)
+    flat = norm < 1e-6
+    e1[flat] = np.array([any_perpendicular(n) for n in nrm[flat]]).reshape(-1, 3)
+    e1[~flat] /= norm[~flat, None]
     e2 = np.cross(nrm, e1)
-    dirs = plane_dirs(e1, e2, T.WALL_ANGLES)
-    o = np.repeat(cen, 8, axis=0)
-    t, hit = rays(surface, o, dirs.reshape(-1, 3), np.repeat(2.5 * rad, 8))
-    ratio = np.where(hit, t / np.repeat(rad, 8), np.inf).reshape(-1, 8)
+    k = CLEAN_RAYS
+    dirs = plane_dirs(e1, e2, np.arange(k) * (2 * np.pi / k))
+    o = np.repeat(cen, k, axis=0)
+    t, hit = rays(surface, o, dirs.reshape(-1, 3), np.repeat(2.5 * rad, k))
+    t = np.where(hit, t, np.inf).reshape(-1, k)
+    med = np.median(t, axis=1)
+    ratio = t / np.where(np.isfinite(med), med, 1.0)[:, None]
     bad = np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1)
+    bad[~np.isfinite(med)] = np.inf
     limit = np.log(opt.clean_ratio)
-    for q, (key, pl, rev, ts, r_i, tmax) in enumerate(queries):
+    for q, (key, pl, rev, ts, r_i, tmax, _) in enumerate(queries):
         bq = bad[owner == q]
         ok = np.flatnonzero(bq <= limit)
         t_clean = ts[ok[0]] if len(ok) else ts[int(np.argmin(bq))]
