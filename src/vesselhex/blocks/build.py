@@ -24,7 +24,8 @@ import numpy as np
 from vesselhex.blocks import sidebranch as SB
 from vesselhex.blocks import template as T
 from vesselhex.blocks.checks import corner_jacobians, tag_faces
-from vesselhex.blocks.geometry import RAY_WINDOW, Polyline, branch_radii, plane_dirs, rays, wall_points
+from vesselhex.blocks.geometry import (RAY_WINDOW, Polyline, branch_radii, plane_dirs, rays, roundness,
+                                       section_rays, wall_points)
 from vesselhex.blocks.frames import (any_perpendicular, arclength, reduce_quarter, rotate_about,
                                      rotation_minimising, signed_angle)
 from vesselhex.blocks.structure import BlockStructure
@@ -676,11 +677,7 @@ def _shared_positions(surface, lines, clear, opt) -> dict:
         ts = np.linspace(0.25, 0.75, 11) * pl.length
         pos, rad, tan = pl.at(ts)
         e1 = np.array([any_perpendicular(n) for n in tan])
-        e2 = np.cross(tan, e1)
-        dirs = plane_dirs(e1, e2, T.WALL_ANGLES)
-        t, hit = rays(surface, np.repeat(pos, 8, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * rad, 8))
-        ratio = np.where(hit, t / np.repeat(rad, 8), 2.5).reshape(-1, 8)
-        bad = np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1)
+        bad = roundness(section_rays(surface, pos, e1, np.cross(tan, e1), rad, 8), rad, miss=2.5)
         # prefer the proportional split among near-equal candidates
         prop = pl.length * d0 / (d0 + d1)
         score = bad + 0.05 * np.abs(ts - prop) / pl.length
@@ -867,15 +864,9 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
     flat = norm < 1e-6
     e1[flat] = np.array([any_perpendicular(n) for n in nrm[flat]]).reshape(-1, 3)
     e1[~flat] /= norm[~flat, None]
-    e2 = np.cross(nrm, e1)
-    k = CLEAN_RAYS
-    dirs = plane_dirs(e1, e2, np.arange(k) * (2 * np.pi / k))
-    o = np.repeat(cen, k, axis=0)
-    t, hit = rays(surface, o, dirs.reshape(-1, 3), np.repeat(2.5 * rad, k))
-    t = np.where(hit, t, np.inf).reshape(-1, k)
+    t = section_rays(surface, cen, e1, np.cross(nrm, e1), rad, CLEAN_RAYS)
     med = np.median(t, axis=1)
-    ratio = t / np.where(np.isfinite(med), med, 1.0)[:, None]
-    bad = np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1)
+    bad = roundness(t, np.where(np.isfinite(med), med, 1.0))
     bad[~np.isfinite(med)] = np.inf
     limit = np.log(opt.clean_ratio)
     for q, (key, pl, rev, ts, r_i, tmax, _) in enumerate(queries):

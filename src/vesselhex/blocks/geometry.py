@@ -54,6 +54,24 @@ def plane_dirs(e1: np.ndarray, e2: np.ndarray, angles: np.ndarray) -> np.ndarray
     return e1[:, None, :] * c[None, :, None] + e2[:, None, :] * s[None, :, None]
 
 
+def section_rays(surface, centre: np.ndarray, e1: np.ndarray, e2: np.ndarray, radius: np.ndarray,
+                 n_rays: int) -> np.ndarray:
+    """(k, n_rays) distance to the wall along n_rays rays in the planes (e1, e2) (k, 3) from
+    centres (k, 3), at angles 2 pi j / n_rays from e1, reaching 2.5 x radius (k,); inf where a ray
+    misses."""
+    dirs = plane_dirs(e1, e2, np.arange(n_rays) * (2 * np.pi / n_rays))
+    t, hit = rays(surface, np.repeat(centre, n_rays, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * radius, n_rays))
+    return np.where(hit, t, np.inf).reshape(-1, n_rays)
+
+
+def roundness(t: np.ndarray, ref: np.ndarray, miss: float = np.inf) -> np.ndarray:
+    """(k,) worst deviation max_j |log(t_kj / ref_k)| of the ray lengths t (k, n) (section_rays)
+    from a reference length ref (k,); a missing ray (inf) counts as the ratio `miss`. A section
+    is clean (one round lumen) when it is at most log(clean_ratio)."""
+    ratio = np.where(np.isinf(t), miss, t / ref[:, None])
+    return np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1)
+
+
 def wall_points(surface, centre, dirs, radius, normal, on_cap=None):
     """Wall points along in-plane rays (k, a, 3) from centres (k, 3); falls back to a projection
     within the section plane from the nominal circle where a ray misses or is far off.

@@ -35,7 +35,8 @@ import numpy as np
 from vesselhex.blocks import template as T
 from vesselhex.blocks.checks import corner_jacobians
 from vesselhex.blocks.frames import any_perpendicular, arclength
-from vesselhex.blocks.geometry import Polyline, branch_radii, plane_dirs, rays, wall_points
+from vesselhex.blocks.geometry import (Polyline, branch_radii, plane_dirs, rays, roundness, section_rays,
+                                       wall_points)
 
 PARENT_ANGLE = 120.0   # deg, smallest angle between the two parent branches
 SIDE_ANGLE = 25.0      # deg, smallest angle between the side branch and the parent's axis
@@ -129,17 +130,9 @@ def smooth_tangent(pl, s: np.ndarray, window: np.ndarray) -> np.ndarray:
 
 
 def _section_rays(surface, centre, normal, radius, n_rays=N_RAYS):
-    """(k, n_rays) wall distance / radius of in-plane rays (inf where a ray misses)."""
-
+    """(k, n_rays) wall distances of in-plane rays (inf where a ray misses), frames by any_perpendicular."""
     e1 = np.array([any_perpendicular(n) for n in normal])
-    e2 = np.cross(normal, e1)
-    dirs = plane_dirs(e1, e2, np.arange(n_rays) * (2 * np.pi / n_rays))
-    t, hit = rays(surface, np.repeat(centre, n_rays, axis=0), dirs.reshape(-1, 3), np.repeat(2.5 * radius, n_rays))
-    return np.where(hit, t / np.repeat(radius, n_rays), np.inf).reshape(-1, n_rays)
-
-
-def _clean(ratio: np.ndarray, clean_ratio: float) -> np.ndarray:
-    return np.max(np.abs(np.log(np.maximum(ratio, 1e-12))), axis=1) <= np.log(clean_ratio)
+    return section_rays(surface, centre, e1, np.cross(normal, e1), radius, n_rays)
 
 
 def _rim_flat(surface, centre, normal, radius, u, alpha, tol, with_centre: bool = True) -> np.ndarray:
@@ -351,7 +344,7 @@ def _layout(surface, P, R, deg, chain, side, X, opt):
         s_c = s_c[okr]
         c, rr, _ = ch.at(s_c)
         nrm = smooth_tangent(ch, s_c, rr)
-        clean = _clean(_section_rays(surface, c, nrm, rr), opt.clean_ratio)
+        clean = roundness(_section_rays(surface, c, nrm, rr), rr) <= np.log(opt.clean_ratio)
         clean &= _rim_flat(surface, c, nrm, rr, u, np.radians(alpha), BUMP * r_b)
         if not clean.any():
             return None
@@ -378,7 +371,7 @@ def _layout(surface, P, R, deg, chain, side, X, opt):
     dd, aa = _dist_to_polyline(ring.reshape(-1, 3), ch.p)
     _, rl, _ = ch.at(aa)
     outside = np.all((dd - rl - FLARE_GAP * r_b).reshape(len(tc), -1) >= 0, axis=1)
-    clean = _clean(_section_rays(surface, c, nrm, rr), opt.clean_ratio)
+    clean = roundness(_section_rays(surface, c, nrm, rr), rr) <= np.log(opt.clean_ratio)
     good = np.flatnonzero(outside & clean)
     if not len(good):
         return None
