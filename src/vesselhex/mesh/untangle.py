@@ -240,6 +240,40 @@ def back_onto(surface, x: np.ndarray, fallback: np.ndarray, reach: float) -> np.
     return np.where(ok[:, None], pr.points, fallback)
 
 
+class _Sliding:
+    """The unknowns of one L-BFGS-B stage: interior nodes Y[fi] by their coordinates, wall nodes
+    Y[fw] by two offsets in the surface's tangent plane at their current place, bounded by
+    +-step. Y is in normalised lengths: surface coordinates are Y * scale + offset."""
+
+    def __init__(self, Y, fi, fw, surface, scale: float, offset, step: float):
+        self.Y, self.fi, self.fw, self.surface, self.scale, self.offset = Y, fi, fw, surface, scale, offset
+        self.base = Y[fw].copy()
+        self.t1 = self.t2 = np.zeros((0, 3))
+        if fw.size:
+            self.t1, self.t2 = tangent_frames(surface, self.base * scale + offset)
+        self.z0 = np.concatenate([Y[fi].ravel(), np.zeros(2 * fw.size)])
+        self.bounds = [(None, None)] * (3 * fi.size) + [(-step, step)] * (2 * fw.size)
+
+    def put(self, z: np.ndarray) -> None:
+        """Y from the unknowns z."""
+        self.Y[self.fi] = z[: 3 * self.fi.size].reshape(-1, 3)
+        if self.fw.size:
+            a = z[3 * self.fi.size:].reshape(-1, 2)
+            self.Y[self.fw] = self.base + a[:, :1] * self.t1 + a[:, 1:] * self.t2
+
+    def gradient(self, G: np.ndarray) -> np.ndarray:
+        """The energy's gradient over the unknowns, from its gradient G (N, 3) over Y."""
+        gw = G[self.fw]
+        return np.concatenate([G[self.fi].ravel(),
+                               np.stack([(gw * self.t1).sum(1), (gw * self.t2).sum(1)], 1).ravel()])
+
+    def back_onto_surface(self) -> None:
+        """Wall nodes projected back onto the surface (where that fails: their stage's start)."""
+        if self.fw.size:
+            s, o = self.scale, self.offset
+            self.Y[self.fw] = (back_onto(self.surface, self.Y[self.fw] * s + o, self.base * s + o, 20.0 * s) - o) / s
+
+
 def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=None, surface=None,
                      step: float = 0.5, time_limit: float = np.inf) -> np.ndarray:
     """Minimise the untangling functional over the free nodes of the region for each delta (a
@@ -271,30 +305,17 @@ def _optimise_region(X, H_all, in_h, free, deltas, max_iter, better, on_wall=Non
         if time.perf_counter() > deadline:
             break
         delta = delta_f * typical
-        base = Xl[fw].copy()
-        if fw.size:
-            t1, t2 = tangent_frames(surface, base * scale)
-
-        def put(z):
-            Xl[fi] = z[: 3 * fi.size].reshape(-1, 3)
-            if fw.size:
-                a = z[3 * fi.size:].reshape(-1, 2)
-                Xl[fw] = base + a[:, :1] * t1 + a[:, 1:] * t2
+        u = _Sliding(Xl, fi, fw, surface, scale, 0.0, step)
 
         def f(z):
-            put(z)
+            u.put(z)
             E, G = _energy(Xl, Hl, delta)
-            gw = G[fw]
-            return E, np.concatenate([G[fi].ravel(),
-                                      np.stack([(gw * t1).sum(1), (gw * t2).sum(1)], 1).ravel() if fw.size else []])
+            return E, u.gradient(G)
 
-        z0 = np.concatenate([Xl[fi].ravel(), np.zeros(2 * fw.size)])
-        bounds = [(None, None)] * (3 * fi.size) + [(-step, step)] * (2 * fw.size)
-        res = minimize(f, z0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter},
+        res = minimize(f, u.z0, jac=True, method="L-BFGS-B", bounds=u.bounds, options={"maxiter": max_iter},
                        callback=stop)
-        put(res.x)
-        if fw.size:
-            Xl[fw] = back_onto(surface, Xl[fw] * scale, base * scale, 20.0 * scale) / scale
+        u.put(res.x)
+        u.back_onto_surface()
         done, improved = better(best_state, Xl, Hl)
         if improved:
             best, best_state = Xl[fl].copy(), Xl.copy()
@@ -631,36 +652,23 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
         if time.perf_counter() > deadline:
             break
         delta = delta_f * typical
-        base = Y[fw].copy()
-        t1 = t2 = np.zeros((0, 3))
-        if fw.size:
-            t1, t2 = tangent_frames(surface, base * scale + origin)
-
-        def put(z):
-            Y[fi] = z[: 3 * fi.size].reshape(-1, 3)
-            if fw.size:
-                a = z[3 * fi.size:].reshape(-1, 2)
-                Y[fw] = base + a[:, :1] * t1 + a[:, 1:] * t2
+        u = _Sliding(Y, fi, fw, surface, scale, origin, step)
 
         def f(z):
-            put(z)
+            u.put(z)
             calls[0] += 1
             if time.perf_counter() > deadline:
                 raise _Stop
             if calls[0] % check_every == 0 and quality(Y)[0] == 0:
                 raise _Stop
             E, G = _ho_energy(Y, Cl, p, V, D, delta, bezier)
-            gw = G[fw]
-            return E, np.concatenate([G[fi].ravel(), np.stack([(gw * t1).sum(1), (gw * t2).sum(1)], 1).ravel()])
+            return E, u.gradient(G)
 
-        z0 = np.concatenate([Y[fi].ravel(), np.zeros(2 * fw.size)])
-        bounds = [(None, None)] * (3 * fi.size) + [(-step, step)] * (2 * fw.size)
         try:
-            minimize(f, z0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter})
+            minimize(f, u.z0, jac=True, method="L-BFGS-B", bounds=u.bounds, options={"maxiter": max_iter})
         except _Stop:
             pass
-        if fw.size:
-            Y[fw] = (back_onto(surface, Y[fw] * scale + origin, base * scale + origin, 20.0 * scale) - origin) / scale
+        u.back_onto_surface()
         qy = quality(Y)
         if (qy[0], -qy[1]) < (best_q[0], -best_q[1]):
             best_q, best = qy, Y.copy()
