@@ -111,37 +111,34 @@ def vessel_tree(generations: int = 6, seed: int = 0, radius: float = 3.0, length
         u = np.linspace(0.0, 1.0, n)[1:, None]
         return a + u * L * d, r0 * (1.0 + u[:, 0] * (taper - 1.0))
 
-    def clear(a, d, L, r0):
-        xs, rs = samples(a, d, L, r0)
+    def clear(xs, rs, a, r0):
+        """Whether the samples (xs, rs) of a daughter starting at a (radius r0) keep clear of
+        every vessel kept so far, outside the ball of 2 clearance r0 around a."""
         keep = np.linalg.norm(xs - a, axis=1) >= 2.0 * clearance * r0
         xs, rs = xs[keep], rs[keep]
         if not xs.size:
             return True
+        mine = cKDTree(xs)
         for X, Rx, tree in index():
-            if tree is None:  # the few vessels added since the last k-d tree: all pairs
-                dist = np.linalg.norm(xs[:, None] - X[None], axis=2)
-                hits = dist < clearance * (rs[:, None] + Rx[None])
-                if np.any(hits & (np.linalg.norm(X - a, axis=1) >= 2.0 * clearance * r0)[None]):
-                    return False
-                continue
-            pairs = cKDTree(xs).sparse_distance_matrix(tree, clearance * (rs.max() + r_max), output_type="ndarray")
+            pairs = mine.sparse_distance_matrix(tree, clearance * (rs.max() + r_max), output_type="ndarray")
             i, j, dist = pairs["i"], pairs["j"], pairs["v"]
             if np.any((dist < clearance * (rs[i] + Rx[j])) & (np.linalg.norm(X[j] - a, axis=1) >= 2.0 * clearance * r0)):
                 return False
         return True
 
+    r_max = float(radius)  # no vessel is thicker than the root
     indexed = [0, None]  # probes[:indexed[0]] are in the k-d tree indexed[1] = (X, R, tree)
-    r_max = float(radius)
 
     def index():
+        """(X, R, k-d tree) of the probes: one tree rebuilt every 16 vessels, one of those since."""
         if len(probes) - indexed[0] > 16:
             X = np.concatenate([p[0] for p in probes])
             R = np.concatenate([p[1] for p in probes])
             indexed[:] = [len(probes), (X, R, cKDTree(X))]
         out = [indexed[1]] if indexed[1] is not None else []
         if len(probes) > indexed[0]:
-            out.append((np.concatenate([p[0] for p in probes[indexed[0]:]]),
-                        np.concatenate([p[1] for p in probes[indexed[0]:]]), None))
+            X = np.concatenate([p[0] for p in probes[indexed[0]:]])
+            out.append((X, np.concatenate([p[1] for p in probes[indexed[0]:]]), cKDTree(X)))
         return out
 
     queue = [(0, np.array([0.0, 0.0, 1.0]), float(length), float(radius), 0)]
@@ -162,8 +159,9 @@ def vessel_tree(generations: int = 6, seed: int = 0, radius: float = 3.0, length
                 perp = np.cross(d, rng.normal(size=3))
                 perp /= np.linalg.norm(perp)
                 nd = cos_s * d + sin_s * perp
-                if clear(end, nd, shrink * L, r_end):
-                    probes.append(samples(end, nd, shrink * L, r_end))
+                xs, rs = samples(end, nd, shrink * L, r_end)
+                if clear(xs, rs, end, r_end):
+                    probes.append((xs, rs))
                     queue.append((prev, nd, shrink * L, r_end, gen + 1))
                     break
     return Skeleton(points=np.asarray(pts), radii=np.asarray(rad), edges=np.asarray(edges, dtype=np.int64))
