@@ -1,4 +1,5 @@
-"""Outside oracles shared by the tests: VTK's Verdict quality on the same hexahedra."""
+"""Outside oracles shared by the tests: VTK's Verdict quality on the same hexahedra, gmsh's
+minDetJac (Bezier bounds of det J) on a written .msh."""
 from __future__ import annotations
 
 import numpy as np
@@ -24,3 +25,18 @@ def vtk_scaled_jacobian(points: np.ndarray, hex8: np.ndarray) -> np.ndarray:
     f.SetHexQualityMeasureToScaledJacobian()
     f.Update()
     return vtk_to_numpy(f.GetOutput().GetCellData().GetArray("Quality")).copy()
+
+
+def gmsh_min_det_jac(api, mesh, path) -> np.ndarray:
+    """gmsh's minDetJac (Bezier bounds with adaptive subdivision) of every hexahedron of `mesh`,
+    written to `path` (binary .msh) and read back by gmsh, in element-tag order."""
+    from vesselhex.io.msh import write_msh
+
+    write_msh(path, mesh, binary=True)
+    api.clear()
+    api.open(str(path))
+    types, _, _ = api.model.mesh.getElements(3)
+    assert len(types) == 1, f"expected one hexahedron type, gmsh found {list(types)}"
+    tags = np.sort(np.asarray(api.model.mesh.getElementsByType(int(types[0]))[0], dtype=np.int64))
+    assert tags.size == mesh.n_cells
+    return np.asarray(api.model.mesh.getElementQualities(tags, "minDetJac"))

@@ -8,9 +8,9 @@ import warnings
 import numpy as np
 import pytest
 
+from oracles import gmsh_min_det_jac
 from vesselhex.blocks.build import build_blocks
 from vesselhex.implicit.convolution import ConvolutionSurface
-from vesselhex.io.msh import write_msh
 from vesselhex.mesh import generate as G
 from vesselhex.pipeline import DEFAULT_LEVEL
 from vesselhex.skeleton import synthetic as S
@@ -39,16 +39,6 @@ def surface_and_blocks(key: str):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return surface, build_blocks(sk, surface)
-
-
-def gmsh_min_det_jac(api, mesh, path) -> np.ndarray:
-    write_msh(path, mesh, binary=True)
-    api.clear()
-    api.open(str(path))
-    types, _, _ = api.model.mesh.getElements(3)
-    etags = np.sort(np.asarray(api.model.mesh.getElementsByType(int(types[0]))[0]))
-    assert etags.size == mesh.n_cells
-    return np.asarray(api.model.mesh.getElementQualities(etags, "minDetJac"))
 
 
 def describe(q, mesh, blocks) -> str:

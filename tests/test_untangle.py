@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from meshfactory import structured_hex_mesh
-from vesselhex.io.msh import write_msh
+from oracles import gmsh_min_det_jac
 from vesselhex.mesh.untangle import (_corner_dets, _det_cof, _jacobian, curved_validity, det_bounds,
                                      element_nodes, lagrange_1d, sub_hexes, untangle)
 
@@ -38,17 +38,6 @@ def test_untangle_leaves_a_valid_mesh_alone():
 
 
 # ---------------------------------------------------------------- curved elements (gmsh oracle)
-def gmsh_min_det_jac(api, mesh, path) -> np.ndarray:
-    """gmsh's minDetJac (Bezier bounds with adaptive subdivision) of every hexahedron."""
-    write_msh(path, mesh)
-    api.clear()
-    api.open(str(path))
-    types, _, _ = api.model.mesh.getElements(3)
-    assert len(types) == 1
-    tags = np.sort(np.asarray(api.model.mesh.getElementsByType(int(types[0]))[0], dtype=np.int64))
-    return np.asarray(api.model.mesh.getElementQualities(tags, "minDetJac"))
-
-
 def wall_node_pushed_in(p: int, depth: float) -> tuple:
     """5^3 cube of order p whose wall face z = 0 has a high-order node of the middle element's
     wall face (its centre for even p) pushed inwards by `depth` element sizes: the element folds

@@ -5,10 +5,9 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-import pytest
 
+from oracles import gmsh_min_det_jac
 from vesselhex.blocks.build import branch_paths
-from vesselhex.io.msh import write_msh
 from vesselhex.pipeline import mesh_skeleton
 from vesselhex.skeleton.synthetic import vessel_tree
 from vesselhex.skeleton.validate import validate
@@ -64,12 +63,6 @@ def test_tree_meshes_valid_in_gmsh(gmsh_api, tmp_path):
         warnings.simplefilter("ignore")
         r = mesh_skeleton(sk, order=2, n_el=2)
     assert len(r.mesh.tag_names) == 1 + np.count_nonzero(sk.degree() == 1)  # wall + one cap per terminal
-    path = tmp_path / "tree.msh"
-    write_msh(path, r.mesh, binary=True)
-    gmsh_api.clear()
-    gmsh_api.open(str(path))
-    types, _, _ = gmsh_api.model.mesh.getElements(3)
-    tags = np.asarray(gmsh_api.model.mesh.getElementsByType(int(types[0]))[0])
-    q = np.asarray(gmsh_api.model.mesh.getElementQualities(tags, "minDetJac"))
+    q = gmsh_min_det_jac(gmsh_api, r.mesh, tmp_path / "tree.msh")
     print(f"vessel tree, 5 generations: {r.blocks.n_blocks} blocks, {q.size} elements, min minDetJac {q.min():.3g}")
     assert q.size == r.mesh.n_cells and np.all(q > 0), f"{np.count_nonzero(q <= 0)} invalid"
