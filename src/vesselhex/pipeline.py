@@ -229,7 +229,7 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
     while queue and len(tried) < (FULL_TRIES if use_proxy else len(variants)):
         k = queue.pop(0)
         blocks = build(k)
-        if blocks is None or k in meshed:
+        if blocks is None:
             continue
         meshed.add(k)
         try:
