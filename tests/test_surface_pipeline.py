@@ -13,10 +13,10 @@ import igl
 import meshio
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from conftest import data_path
 from vesselhex import cli
+from vesselhex.fidelity import local_radius, wall_fidelity, wall_triangles
 from vesselhex.io.msh import write_msh
 from vesselhex.skeleton.readers import read_skeleton, write_skeleton_json
 from vesselhex.surface import prepare_surface
@@ -75,32 +75,13 @@ def closed_volume(V: np.ndarray, F: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
 
 
-def wall_triangles(mesh) -> np.ndarray:
-    """(k, 3) triangles of the sub-quads of every wall boundary quad (tag 1)."""
-    p = mesh.order
-    Q = mesh.bfaces[mesh.bface_tag == 1]
-    a, b = np.meshgrid(np.arange(p), np.arange(p), indexing="ij")
-    c00 = (a + (p + 1) * b).ravel()
-    c10, c01, c11 = c00 + 1, c00 + p + 1, c00 + p + 2
-    T = np.concatenate([Q[:, np.stack([c00, c10, c11], 1)], Q[:, np.stack([c00, c11, c01], 1)]], axis=1)
-    return T.reshape(-1, 3).astype(np.int64)
-
-
-def local_radius(sk, x: np.ndarray) -> np.ndarray:
-    """Radius of the nearest skeleton point (skeleton densified along its segments)."""
-    e = sk.edges
-    t = np.linspace(0, 1, 9)[:, None, None]
-    P = ((1 - t) * sk.points[e[:, 0]] + t * sk.points[e[:, 1]]).reshape(-1, 3)
-    R = ((1 - t[..., 0]) * sk.radii[e[:, 0]] + t[..., 0] * sk.radii[e[:, 1]]).reshape(-1)
-    return R[cKDTree(P).query(x)[1]]
-
-
-# Known gap (issue "From a triangulated vessel surface" stays open): the coronary phantom's tubes
-# are pushed into their parents, leaving thin slits in the input surface at two joins (gaps under
-# 0.2 r wide and about 0.7 r deep, about 0.05% of the wall): no mesh wall at 2 elements per block
-# edge follows them (fidelity). (The curved elements that fold next to a slit at p = 2 are
-# repaired by the untangling's sliding wall nodes: that test is strict.)
-KNOWN_GAPS = {("coronary-phantom", "fidelity"): "coronary phantom: thin slits in the input surface at two joins"}
+# Known gap (issue "From a triangulated vessel surface" stays open): at one junction of the
+# coronary phantom a side branch leaves its parent at a shallow angle, and the wall between them
+# ends in a sharp lip: a wedge about 0.1 r thick and 1.5 r long, at the edge of the branch's
+# opening. The junction's blocks span it (its hub's mid-section wall vertex stands 1.8 mm behind the
+# lip's tip, 10 degrees off it), so input samples on the lip are up to 0.8 r from the mesh wall;
+# the run reports that place and its thickness (fidelity.wall_fidelity, a warning).
+KNOWN_GAPS = {("coronary-phantom", "fidelity"): "coronary phantom: a sharp lip (0.1 r thick) at a side-branch opening"}
 
 
 def _known_gap(request, *key):
@@ -178,6 +159,11 @@ def test_wall_fidelity(tmpdir_str, name, request):
     back = np.sqrt(igl.point_mesh_squared_distance(s, mesh.points, wall_triangles(mesh))[0]) / local_radius(sk, s)
     print(f"{name}: wall nodes -> input wall max {d.max():.3g} x r; input wall -> mesh wall max {back.max():.3g}, "
           f"99.9% {np.quantile(back, 0.999):.3g}, median {np.median(back):.3g} x r")
+    # the run's own report (same samples) says the same
+    fid = wall_fidelity(mesh, ps.V, ps.F, ps.wall_faces, sk, samples=s)
+    assert np.isclose(fid["surface_to_wall"]["max"], back.max(), rtol=1e-9, atol=1e-12)
+    assert fid["surface_to_wall"]["n_over"] == int(np.count_nonzero(back > 0.10))
+    assert np.isclose(fid["nodes_to_surface_max"], d.max(), rtol=1e-6, atol=1e-12)
     assert d.max() <= 1e-6, f"{name}: a wall node is {d.max():.3g} local radii off the input surface"
     assert back.max() <= 0.10, f"{name}: input wall {back.max():.3g} local radii from the mesh wall"
 

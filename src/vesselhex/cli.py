@@ -78,6 +78,8 @@ def _names(names: list[str], most: int = 8) -> str:
 
 
 def print_summary(con: Console, summary: dict, outputs: list[str]) -> None:
+    from vesselhex.fidelity import describe
+
     sj = summary["scaled_jacobian"]
     lines = [
         f"blocks    {summary['blocks']:>12,d}",
@@ -88,6 +90,7 @@ def print_summary(con: Console, summary: dict, outputs: list[str]) -> None:
         *([f"det J bound       {summary['n_not_proven_valid']} element(s) not proven valid "
            "(Bezier lower bound of det J <= 0, gmsh's minDetJac criterion)"]
           if summary.get("n_not_proven_valid") else []),
+        *([f"fidelity  {describe(summary['fidelity'])}"] if "fidelity" in summary else []),
         "groups    volume: " + _names(summary["groups"]["volume"])
         + "; boundary: " + _names(summary["groups"]["boundary"]),
         "time      " + "  ".join(f"{k} {v:.2f}s" for k, v in summary["timings_s"].items())

@@ -72,6 +72,7 @@ class Result:
             "n_not_proven_valid": int(self.report.get("det_jacobian_bound", {}).get("n_not_positive", 0)),
             "groups": {"volume": list(self.mesh.region_names.values()),
                        "boundary": [self.mesh.tag_names[k] for k in sorted(self.mesh.tag_names)]},
+            **({"fidelity": self.report["fidelity"]} if "fidelity" in self.report else {}),
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "peak_memory_mb": round(peak_memory_mb(), 1),
         }

@@ -10,6 +10,7 @@ so the same surface in metres or millimetres gives the same mesh up to that scal
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -77,8 +78,10 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
     scale multiplies the surface (and a given skeleton) coordinates. skeleton_path: use this
     skeleton (same units as the surface file) instead of extracting one. Returns a
     pipeline.Result with triangles = (V, F) of the capped surface, caps, and timings for the
-    stages read, skeleton, sdf, blocks, mesh, quality (seconds).
+    stages read, skeleton, sdf, blocks, mesh, quality, fidelity (seconds); report["fidelity"]:
+    fidelity.wall_fidelity of the mesh to the capped surface (a warning names where it misses by > 0.1 r).
     """
+    from vesselhex.fidelity import far_message, wall_fidelity
     from vesselhex.implicit.sdf import SignedDistanceSurface
     from vesselhex.pipeline import Result, Timer, build_and_mesh, check_order
     from vesselhex.quality import quality_report
@@ -110,6 +113,11 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
     with timer("quality"):
         report = quality_report(mesh, n_not_proven=info["uncertified"])
     report["block_variant"] = info
+    with timer("fidelity"):
+        report["fidelity"] = wall_fidelity(mesh, ps.V, ps.F, ps.wall_faces, sk, surface=sdf)
+    msg = far_message(report["fidelity"])
+    if msg:
+        warnings.warn(msg, stacklevel=2)
     return Result(skeleton=sk, surface=sdf, blocks=blocks, mesh=mesh, report=report, timings=timer.t,
                   caps=ps.caps, triangles=(ps.V, ps.F))
 

@@ -1,0 +1,187 @@
+"""How closely a mesh follows the triangulated surface it was made from (surface input).
+
+Distances are in local vessel radii: the radius of the nearest skeleton point, the skeleton
+densified along its segments. Two directions are measured:
+- wall nodes -> input wall: how well the nodes were projected (should be ~1e-9);
+- input wall -> mesh wall: area-weighted random samples of the input wall (caps excluded) to the
+  mesh's wall, each wall quad split into the 2 p^2 triangles of its node lattice. This catches
+  what the blocks do not follow: a branch cut short, a fin or blade of the input finer than the
+  blocks. Samples further than `tol` are grouped into clusters (one per place), each with the
+  input's thickness there (the solid across it, outwards), so a report can say what was missed.
+Also the mesh volume (Gauss quadrature of det J) against the capped surface's enclosed volume.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from vesselhex.mesh.hexmesh import HexMesh
+from vesselhex.skeleton.graph import Skeleton
+
+TOL = 0.1              # local radii: input wall samples further from the mesh wall are reported
+N_SAMPLES = 20_000     # input wall samples
+MAX_CLUSTERS = 5       # far places reported
+CLUSTER_RADII = 2.0    # far samples within this many local radii of a cluster's worst belong to it
+THIN = 0.25            # local radii: a missed place this thin (the solid across it) is named a sheet finer than the blocks
+
+
+def wall_triangles(mesh: HexMesh, tag: int = 1) -> np.ndarray:
+    """(2 p^2 nf, 3) node triangles of the boundary quads with `tag` (1 = wall), each quad's
+    (p+1) x (p+1) node lattice split into p^2 sub-quads and those into two triangles."""
+    p = mesh.order
+    Q = mesh.bfaces[mesh.bface_tag == tag]
+    a, b = np.meshgrid(np.arange(p), np.arange(p), indexing="ij")
+    c00 = (a + (p + 1) * b).ravel()
+    c10, c01, c11 = c00 + 1, c00 + p + 1, c00 + p + 2
+    T = np.concatenate([Q[:, np.stack([c00, c10, c11], 1)], Q[:, np.stack([c00, c11, c01], 1)]], axis=1)
+    return T.reshape(-1, 3).astype(np.int64)
+
+
+def local_radius(skeleton: Skeleton, x: np.ndarray, per_segment: int = 8) -> np.ndarray:
+    """(n,) radius of the skeleton point nearest each x (n, 3), the skeleton densified to
+    per_segment pieces per segment (radii interpolated linearly)."""
+    e = skeleton.edges
+    t = np.linspace(0.0, 1.0, per_segment + 1)[:, None, None]
+    P = ((1 - t) * skeleton.points[e[:, 0]] + t * skeleton.points[e[:, 1]]).reshape(-1, 3)
+    R = ((1 - t[..., 0]) * skeleton.radii[e[:, 0]] + t[..., 0] * skeleton.radii[e[:, 1]]).reshape(-1)
+    return R[cKDTree(P).query(x)[1]]
+
+
+def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """n area-weighted uniform random points on the triangles F of V: (points (n, 3), face ids (n,))."""
+    rng = np.random.default_rng(seed)
+    A = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    f = rng.choice(len(F), size=n, p=A / A.sum())
+    u, v = rng.random((2, n))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    a = V[F[f, 0]]
+    return a + u[:, None] * (V[F[f, 1]] - a) + v[:, None] * (V[F[f, 2]] - a), f
+
+
+def mesh_volume(mesh: HexMesh) -> float:
+    """Volume of a Lagrange hex mesh: Gauss-Legendre quadrature of det J, exact for its degree
+    (3p - 1 per direction: ceil(3p / 2) points)."""
+    from vesselhex.quality import CHUNK, _along, _frame_measures, lagrange_matrices
+
+    p = mesh.order
+    n = p + 1
+    x, w = np.polynomial.legendre.leggauss((3 * p + 1) // 2)
+    Vm, D = lagrange_matrices(p, x)
+    W = (w[:, None, None] * w[None, :, None] * w[None, None, :]).ravel()  # (k, j, i) order; symmetric
+    total = 0.0
+    for lo in range(0, mesh.n_cells, CHUNK):
+        X = np.moveaxis(mesh.points[mesh.cells[lo:lo + CHUNK]], -1, 0).reshape(3, -1, n, n, n)
+        Xi = _along(_along(_along(X, D, 0), Vm, 1), Vm, 2)
+        Xj = _along(_along(_along(X, Vm, 0), D, 1), Vm, 2)
+        Xk = _along(_along(_along(X, Vm, 0), Vm, 1), D, 2)
+        c = X.shape[1]
+        det, _ = _frame_measures(*(a.reshape(3, c, -1) for a in (Xi, Xj, Xk)))
+        total += float((det @ W).sum())
+    return total
+
+
+def enclosed_volume(V: np.ndarray, F: np.ndarray) -> float:
+    """Signed volume enclosed by a closed, outward-oriented triangulation."""
+    return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
+
+
+class _Inverted:
+    """The implicit surface with its sign flipped: rays then run from the solid into the lumen."""
+
+    def __init__(self, surface):
+        self.surface = surface
+
+    def value(self, x):
+        return -np.asarray(self.surface.value(x))
+
+
+def _thickness(surface, x: np.ndarray, normal: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(k,) solid thickness (local radii) outwards from wall points x along their outward normals,
+    up to 2 r (inf: thicker, or the outside)."""
+    from vesselhex.implicit.projection import ray_to_surface
+
+    start = x + 1e-4 * r[:, None] * normal
+    t, hit = ray_to_surface(_Inverted(surface), start, normal, 2.0 * r, n_samples=400)
+    return np.where(hit, (t + 1e-4 * r) / r, np.inf)
+
+
+def _clusters(x: np.ndarray, d: np.ndarray, r: np.ndarray) -> list[np.ndarray]:
+    """Indices of the far samples x grouped greedily: the worst, and all within CLUSTER_RADII of it."""
+    left = np.argsort(-d)
+    out = []
+    while len(left) and len(out) < MAX_CLUSTERS:
+        k = left[0]
+        near = np.linalg.norm(x[left] - x[k], axis=1) <= CLUSTER_RADII * r[k]
+        out.append(left[near])
+        left = left[~near]
+    return out
+
+
+def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.ndarray, skeleton: Skeleton,
+                  surface=None, n_samples: int = N_SAMPLES, seed: int = 0, tol: float = TOL,
+                  samples: np.ndarray | None = None) -> dict:
+    """Fidelity of mesh to the capped input surface (V, F); wall_faces: (m,) face ids of the wall
+    (not the caps). surface: the implicit surface the mesh was projected on (for the thickness of
+    the input where it is missed; optional). samples: (n, 3) points of the input wall to use
+    instead of n_samples random ones (seed). Returns a JSON-ready dict (distances in local radii):
+    nodes_to_surface_max, surface_to_wall {max, p999, median, n_over, n}, tol, far [{centre,
+    samples, max, thickness}] (worst first), volume_ratio (mesh / enclosed by (V, F))."""
+    import igl
+
+    V = np.asarray(V, dtype=np.float64)
+    Fw = np.asarray(F)[np.asarray(wall_faces)]
+    wn = np.unique(mesh.bfaces[mesh.bface_tag == 1])
+    xn = mesh.points[wn]
+    d_nodes = np.sqrt(igl.point_mesh_squared_distance(xn, V, Fw)[0]) / local_radius(skeleton, xn)
+    if samples is None:
+        s, f = sample_surface(V, Fw, n_samples, seed)
+        nrm = np.cross(V[Fw[f, 1]] - V[Fw[f, 0]], V[Fw[f, 2]] - V[Fw[f, 0]])
+    else:
+        s = np.asarray(samples, dtype=np.float64)
+        _, fi, _ = igl.point_mesh_squared_distance(s, V, Fw)
+        nrm = np.cross(V[Fw[fi, 1]] - V[Fw[fi, 0]], V[Fw[fi, 2]] - V[Fw[fi, 0]])
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    r = local_radius(skeleton, s)
+    d = np.sqrt(igl.point_mesh_squared_distance(s, mesh.points, wall_triangles(mesh))[0]) / r
+    over = np.flatnonzero(d > tol)
+    far = []
+    for c in _clusters(s[over], d[over], r[over]):
+        idx = over[c]
+        k = idx[0]
+        th = float(_thickness(surface, s[k:k + 1], nrm[k:k + 1], r[k:k + 1])[0]) if surface is not None else None
+        far.append({"centre": s[k].tolist(), "samples": int(len(idx)), "max": float(d[k]),
+                    "thickness": th if th is None or np.isfinite(th) else None})
+    return {
+        "nodes_to_surface_max": float(d_nodes.max()) if len(d_nodes) else 0.0,
+        "surface_to_wall": {"max": float(d.max()), "p999": float(np.quantile(d, 0.999)),
+                            "median": float(np.median(d)), "n_over": int(len(over)), "n": int(len(d))},
+        "tol": float(tol),
+        "far": far,
+        "volume_ratio": mesh_volume(mesh) / enclosed_volume(V, np.asarray(F)),
+    }
+
+
+def describe(fid: dict) -> str:
+    """One line for a summary: the input-to-mesh distances and the volume ratio."""
+    s = fid["surface_to_wall"]
+    line = (f"input wall to mesh wall max {s['max']:.3f} r, 99.9% {s['p999']:.3f} r, median {s['median']:.4f} r; "
+            f"volume {fid['volume_ratio']:.4f} x the surface's")
+    if s["n_over"]:
+        line += f"; {s['n_over']} of {s['n']:,d} samples > {fid['tol']:g} r"
+    return line
+
+
+def far_message(fid: dict) -> str | None:
+    """A warning naming where the mesh misses the input by more than tol, or None."""
+    s = fid["surface_to_wall"]
+    if not s["n_over"]:
+        return None
+    parts = []
+    for c in fid["far"]:
+        where = f"{c['max']:.2f} r near {np.round(c['centre'], 4).tolist()} ({c['samples']} samples"
+        if c.get("thickness") is not None and c["thickness"] < THIN:
+            where += f"; the input is a sheet {c['thickness']:.2f} r thick there, finer than the blocks"
+        parts.append(where + ")")
+    return (f"the mesh wall misses the input surface by more than {fid['tol']:g} local radii at "
+            f"{len(fid['far'])} place(s): " + "; ".join(parts))
