@@ -797,6 +797,7 @@ def _branch_frames(pos, nrm, s, a0, a1) -> np.ndarray:
 
 
 CLEAN_RAYS = 16  # rays of the clean-section test
+CLEAN_ROUND = 8  # candidate sections per branch end tested in one round (the first clean one ends the search)
 
 
 def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
@@ -846,7 +847,7 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
             queries.append(((b, end), pl, end == 1, ts, r_i, tmax, info["d"]))
     if not queries:
         return out
-    cen, nrm, rad, owner, ref = [], [], [], [], []
+    cen, nrm, rad, owner, col, ref = [], [], [], [], [], []
     for q, (key, pl, rev, ts, r_i, tmax, d) in enumerate(queries):
         tt = pl.length - ts if rev else ts
         pos, rr, tan = pl.at(tt)
@@ -854,8 +855,9 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
         nrm.append(tan)
         rad.append(rr)
         owner.append(np.full(len(ts), q))
+        col.append(np.arange(len(ts)))
         ref.append(np.repeat(d[None], len(ts), axis=0))
-    cen, nrm, rad, owner, ref = map(np.concatenate, (cen, nrm, rad, owner, ref))
+    cen, nrm, rad, owner, col, ref = map(np.concatenate, (cen, nrm, rad, owner, col, ref))
     # CLEAN_RAYS rays from the junction's line d (in the section plane): the test is blind to the
     # skeleton's orientation. Ray lengths are compared with their own median, not the skeleton
     # radius (the inscribed one), so that an oval lumen is clean while two merging ones are not
@@ -864,14 +866,26 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
     flat = norm < 1e-6
     e1[flat] = np.array([any_perpendicular(n) for n in nrm[flat]]).reshape(-1, 3)
     e1[~flat] /= norm[~flat, None]
-    t = section_rays(surface, cen, e1, np.cross(nrm, e1), rad, CLEAN_RAYS)
-    med = np.median(t, axis=1)
-    bad = roundness(t, np.where(np.isfinite(med), med, 1.0))
-    bad[~np.isfinite(med)] = np.inf
+    e2 = np.cross(nrm, e1)
     limit = np.log(opt.clean_ratio)
+    # candidates are tested outwards in rounds of CLEAN_ROUND per branch end, all ends in one
+    # batch; an end stops at its first clean candidate (most do in the first round). Untested
+    # candidates keep nan: only an end with no clean candidate needs them all (its best is kept)
+    bad = np.full(len(cen), np.nan)
+    todo = np.ones(len(queries), dtype=bool)
+    for lo in range(0, int(col.max()) + 1, CLEAN_ROUND):
+        sel = np.flatnonzero(todo[owner] & (col >= lo) & (col < lo + CLEAN_ROUND))
+        if not len(sel):
+            break
+        t = section_rays(surface, cen[sel], e1[sel], e2[sel], rad[sel], CLEAN_RAYS)
+        med = np.median(t, axis=1)
+        b = roundness(t, np.where(np.isfinite(med), med, 1.0))
+        b[~np.isfinite(med)] = np.inf
+        bad[sel] = b
+        todo[np.unique(owner[sel][b <= limit])] = False
     for q, (key, pl, rev, ts, r_i, tmax, _) in enumerate(queries):
         bq = bad[owner == q]
-        ok = np.flatnonzero(bq <= limit)
+        ok = np.flatnonzero(bq <= limit)  # nan (untested, beyond the first clean) compares False
         t_clean = ts[ok[0]] if len(ok) else ts[int(np.argmin(bq))]
         if not len(ok):
             warnings.warn(f"junction near {np.round(pl.p[0] if not rev else pl.p[-1], 3).tolist()}: no clean "
