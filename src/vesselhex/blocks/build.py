@@ -585,9 +585,12 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
         hbranch.append(np.full(len(h), b))
 
     # --- junction blocks
-    for jn, info in enumerate(jinfo):
-        jv, jh = _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2,
-                                  sec_rad, R, nv, layers=opt.junction_layers)
+    v0 = nv + np.cumsum([0] + [junction_vertex_count(len(info["order"]), opt.junction_layers) for info in jinfo])
+    built = _batched_rays(surface, [
+        _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2, sec_rad, R,
+                         int(v0[jn]), layers=opt.junction_layers) for jn, info in enumerate(jinfo)])
+    for jn, (info, (jv, jh)) in enumerate(zip(jinfo, built)):
+        assert nv == v0[jn] and len(jv) == v0[jn + 1] - v0[jn]
         vertices.append(jv)
         scale.append(np.full(len(jv), float(R[info["point"]])))
         nv += len(jv)
@@ -1026,9 +1029,43 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
             break
 
 
+def junction_vertex_count(n_branches: int, layers: int) -> int:
+    """New vertices of one junction (_junction_blocks): the reference line (5), 6 per middle
+    half-section, and with four layers 5 + 2 x 6 per branch for the intermediate half-sections."""
+    return 5 + 6 * n_branches + (17 * n_branches if layers == 4 else 0)
+
+
+def _batched_rays(surface, steps: list) -> list:
+    """Run generators that yield wall-ray requests (origins (k, 3), dirs (k, 3), t_max (k,)) and
+    receive (t, hit), one `rays` call per round for all of them (a call per junction and ray
+    costs more than the rays); returns each generator's return value."""
+    out = [None] * len(steps)
+    pending = {}
+
+    def advance(i, value):
+        try:
+            pending[i] = steps[i].send(value)
+        except StopIteration as stop:
+            out[i] = stop.value
+
+    for i in range(len(steps)):
+        advance(i, None)
+    while pending:
+        keys = sorted(pending)
+        reqs = [pending.pop(i) for i in keys]
+        t, hit = rays(surface, *(np.concatenate([r[j] for r in reqs]) for j in range(3)))
+        ends = np.cumsum([len(r[0]) for r in reqs])
+        for i, a, b in zip(keys, np.r_[0, ends[:-1]], ends):
+            advance(i, (t[a:b], hit[a:b]))
+    return out
+
+
 def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2, sec_rad, R, v0,
                      layers: int = 2):
-    """Vertices (new) and hexes of one junction: 12 (layers=2) or 24 (layers=4) per branch."""
+    """Vertices (new) and hexes of one junction: 12 (layers=2) or 24 (layers=4) per branch.
+
+    A generator (driven by _batched_rays): each wall ray it needs is yielded as (origins, dirs,
+    t_max) and answered with (t, hit)."""
     d = info["d"]
     Xp = info["X"]
     slots = [int(s) for s in info["order"]]  # ccw around d
@@ -1040,7 +1077,7 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
     rmax = float(max(sec_rad[s] for s in secs))
     reach = float(max(np.linalg.norm(sec_v[s, 4] - Xp) for s in secs)) + 2 * rmax
     # reference segment from wall to wall along d
-    t, hit = rays(surface, np.array([Xp, Xp]), np.array([d, -d]), np.array([reach, reach]))
+    t, hit = yield np.array([Xp, Xp]), np.array([d, -d]), np.array([reach, reach])
     if not hit.all():
         raise MeshingError(f"bifurcation at {np.round(Xp, 3).tolist()}: the reference line does not reach the wall")
     top, bot = Xp + t[0] * d, Xp - t[1] * d
@@ -1092,7 +1129,7 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
             delta = sector
         phi = a_i + 0.5 * delta
         w = np.cos(phi) * b0 + np.sin(phi) * b1
-        t2, h2 = rays(surface, M[None], w[None], np.array([reach]))
+        t2, h2 = yield M[None], w[None], np.array([reach])
         if not h2[0]:
             raise MeshingError(f"bifurcation at {np.round(Xp, 3).tolist()}: middle section does not reach the wall"
                                f" (value at centre {float(surface.value(M[None])[0]):.3g}, reach {reach:.3g}, "
@@ -1106,7 +1143,7 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
             nrm /= np.linalg.norm(nrm)
             if nrm @ (c - M) < 0:
                 nrm = -nrm
-            tt, hh = rays(surface, c[None], nrm[None], np.array([reach]))
+            tt, hh = yield c[None], nrm[None], np.array([reach])
             mids.append(c + (tt[0] if hh[0] else 0.0) * nrm)
         W1, W3 = mids
         Tn = [M + T.F_CORNER * (W3 - M), M + T.F_MID * (W2 - M), M + T.F_CORNER * (W1 - M)]

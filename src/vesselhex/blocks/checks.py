@@ -9,17 +9,20 @@ from vesselhex.blocks.structure import FACE_CAP0, FACE_INTERIOR, FACE_WALL, HEX_
 # on the + side; the sign keeps the frame right-handed).
 _CORNER_NB = np.array([[1, 3, 4], [0, 2, 5], [3, 1, 6], [2, 0, 7], [5, 7, 0], [4, 6, 1], [7, 5, 2], [6, 4, 3]])
 _CORNER_SIGN = np.array([1, -1, 1, -1, -1, 1, -1, 1], dtype=float)
+_CHUNK = 4096  # blocks per chunk in corner_jacobians
 
 
 def corner_jacobians(V: np.ndarray, H: np.ndarray, scaled: bool = True) -> np.ndarray:
     """(nb, 8) Jacobian determinants of the trilinear map at the 8 corners of each block
     (scaled by the edge lengths when `scaled`: the Verdict corner values)."""
-    X = V[H]  # (nb, 8, 3)
-    e = X[:, _CORNER_NB, :] - X[:, :, None, :]  # (nb, 8, 3, 3): edges leaving each corner
-    if scaled:
-        e = e / np.maximum(np.linalg.norm(e, axis=3, keepdims=True), 1e-300)
-    det = np.einsum("ijk,ijk->ij", e[:, :, 0], np.cross(e[:, :, 1], e[:, :, 2]))
-    return det * _CORNER_SIGN
+    out = np.empty((len(H), 8))
+    for lo in range(0, len(H), _CHUNK):  # chunks: the (c, 8, 3, 3) temporaries stay in cache
+        X = V[H[lo:lo + _CHUNK]]  # (c, 8, 3)
+        e = X[:, _CORNER_NB, :] - X[:, :, None, :]  # (c, 8, 3, 3): edges leaving each corner
+        if scaled:
+            e = e / np.maximum(np.linalg.norm(e, axis=3, keepdims=True), 1e-300)
+        out[lo:lo + _CHUNK] = np.einsum("ijk,ijk->ij", e[:, :, 0], np.cross(e[:, :, 1], e[:, :, 2])) * _CORNER_SIGN
+    return out
 
 
 def face_keys(H: np.ndarray) -> np.ndarray:
