@@ -98,6 +98,20 @@ def test_chunking_consistent(monkeypatch):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
+def test_linear_kernel_equals_the_numpy_reference(monkeypatch):
+    """The compiled Verdict scaled Jacobian of linear hexes against the chunked numpy one, on
+    warped, inverted and degenerate elements."""
+    m = structured_hex_mesh(4, 1, warp=0.6)
+    H = m.cells[:, o.tensor_to_vtk_hex(1)].copy()
+    H[2] = H[2][[4, 5, 6, 7, 0, 1, 2, 3]]  # inverted
+    H[5, 1] = H[5, 0]  # a collapsed edge
+    fast = Q.scaled_jacobian_linear(m.points, H)
+    monkeypatch.setattr(Q, "USE_NUMBA", False)
+    ref = Q.scaled_jacobian_linear(m.points, H)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-13)
+    assert fast[2] < 0 and fast[5] == ref[5]
+
+
 def test_summarize_histogram_report():
     v = np.array([-0.5, 0.0, 0.3, 0.55, 0.9, 1.0, 1.0 + 1e-15, np.nan])
     s = Q.summarize(v[:-1])

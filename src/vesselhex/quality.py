@@ -14,7 +14,7 @@ from vesselhex.io.ordering import tensor_to_vtk_hex
 from vesselhex.mesh.hexmesh import HexMesh
 
 CHUNK = 8192  # elements per chunk: bounded memory for any mesh size
-USE_NUMBA = True  # compiled kernel for node samples; the numpy path (chunked) is the reference
+USE_NUMBA = True  # compiled kernels (node samples, linear scaled Jacobian); the numpy paths (chunked) are the reference
 
 # For each corner (VTK/gmsh corner order) the three neighbours forming a right-handed frame.
 _CORNER_FRAMES = np.array([[1, 3, 4], [2, 0, 5], [3, 1, 6], [0, 2, 7],
@@ -33,6 +33,38 @@ def _scaled(a, b, c) -> np.ndarray:
     return np.divide(det, den, out=np.zeros_like(det), where=den > 0)
 
 
+@njit(parallel=True, cache=True, fastmath=False)
+def _linear_kernel(points, hex8, frames, out):  # pragma: no cover (compiled)
+    """scaled_jacobian_linear, one element per iteration: the 8 corner frames and the centre's."""
+    for e in prange(hex8.shape[0]):
+        P = np.empty((8, 3))
+        for c in range(8):
+            q = hex8[e, c]
+            for d in range(3):
+                P[c, d] = points[q, d]
+        best = np.inf
+        for c in range(9):
+            a = np.empty(3)
+            b = np.empty(3)
+            g = np.empty(3)
+            for d in range(3):
+                if c < 8:
+                    a[d] = P[frames[c, 0], d] - P[c, d]
+                    b[d] = P[frames[c, 1], d] - P[c, d]
+                    g[d] = P[frames[c, 2], d] - P[c, d]
+                else:  # principal axes at the centre
+                    a[d] = (P[1, d] - P[0, d]) + (P[2, d] - P[3, d]) + (P[5, d] - P[4, d]) + (P[6, d] - P[7, d])
+                    b[d] = (P[3, d] - P[0, d]) + (P[2, d] - P[1, d]) + (P[7, d] - P[4, d]) + (P[6, d] - P[5, d])
+                    g[d] = (P[4, d] - P[0, d]) + (P[5, d] - P[1, d]) + (P[6, d] - P[2, d]) + (P[7, d] - P[3, d])
+            det = (a[0] * (b[1] * g[2] - b[2] * g[1]) + a[1] * (b[2] * g[0] - b[0] * g[2])
+                   + a[2] * (b[0] * g[1] - b[1] * g[0]))
+            den = np.sqrt((a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) * (b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+                          * (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]))
+            s = det / den if den > 0 else 0.0
+            best = min(best, s)
+        out[e] = best
+
+
 def scaled_jacobian_linear(points: np.ndarray, hex8: np.ndarray) -> np.ndarray:
     """Verdict scaled Jacobian of linear hexahedra (the one VTK's vtkMeshQuality computes).
 
@@ -44,6 +76,9 @@ def scaled_jacobian_linear(points: np.ndarray, hex8: np.ndarray) -> np.ndarray:
     if hex8.ndim != 2 or hex8.shape[1] != 8:
         raise InputError(f"hex8 connectivity must have shape (ne, 8), got {hex8.shape}")
     out = np.empty(hex8.shape[0])
+    if USE_NUMBA:
+        _linear_kernel(np.ascontiguousarray(points), np.ascontiguousarray(hex8), _CORNER_FRAMES, out)
+        return out
     for lo in range(0, hex8.shape[0], CHUNK * 4):
         P = points[hex8[lo:lo + CHUNK * 4]]  # (c, 8, 3)
         e = P[:, _CORNER_FRAMES] - P[:, :, None, :]  # (c, 8, 3, 3): frame vectors per corner
