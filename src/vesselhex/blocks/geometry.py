@@ -92,7 +92,7 @@ def wall_points(surface, centre, dirs, radius, normal, on_cap=None):
     if redo.any():
         idx = np.flatnonzero(redo)
         proj = surface.project(pts[idx], scale=r[idx], plane_normal=nrm[idx])
-        good = np.asarray(proj.converged, dtype=bool)
+        good = proj.placed(r[idx])
         pts[idx[good]] = proj.points[good]
         # where the in-plane projection fails, a ray hit outside the usual window still lies on the wall
         far = idx[~good & hit[idx] & ~cap[idx]]

@@ -11,6 +11,11 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 
+ON_SURFACE = 1e-6  # local radii: a projected point this close to the surface is on it, whether or
+# not its iteration met the (much smaller) tolerance: alternating projections into a plane crawl
+# where the wall runs nearly in that plane (a sliver at a cap's rim)
+
+
 @dataclass
 class Projection:
     """Result of projecting points onto the surface.
@@ -23,6 +28,11 @@ class Projection:
     points: np.ndarray
     converged: np.ndarray
     residual: np.ndarray
+
+    def placed(self, scale: np.ndarray) -> np.ndarray:
+        """(n,) converged, or within ON_SURFACE x scale (n,) of the surface, and finite."""
+        ok = np.asarray(self.converged, dtype=bool) | (np.asarray(self.residual) <= ON_SURFACE * np.asarray(scale))
+        return ok & np.all(np.isfinite(np.asarray(self.points)), axis=1)
 
 
 @runtime_checkable

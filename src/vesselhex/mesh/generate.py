@@ -190,7 +190,7 @@ class _Projector:
                 p = self.surface.project(x[sel], scale=scale[sel], plane_normal=normals, tol=self.tol)
             pts = np.asarray(p.points, dtype=np.float64)
             out[sel] = pts
-            good = np.asarray(p.converged, dtype=bool) & np.all(np.isfinite(pts), axis=1)
+            good = p.placed(scale[sel])
             ok[sel] = good
             res[sel] = np.asarray(p.residual, dtype=np.float64) / scale[sel]
         if inside is not None and not ok.all() and self.surface is not None:

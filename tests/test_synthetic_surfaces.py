@@ -1,0 +1,52 @@
+"""The surface path on synthetic vessels (synth.surfaces.tube_surface: marching cubes of a
+convolution surface, ends cut open by planes), against outside oracles: gmsh's minDetJac of every
+element, the skeleton's own terminal and junction counts, and the fidelity of the mesh to the
+triangles it was given (igl distances)."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from oracles import gmsh_min_det_jac
+from vesselhex.fidelity import local_radius, wall_triangles
+from vesselhex.skeleton import synthetic as S
+from vesselhex.surface_pipeline import mesh_surface_file
+from vesselhex.synth.dissection import write_stl
+from vesselhex.synth.surfaces import tube_surface
+
+CASES = {
+    # the cut leaves sliver triangles at a rim, where projecting into the cap plane crawls: its
+    # wall points were lost ("could not be placed on the surface") before they counted as placed
+    # within 1e-6 r (implicit.base.ON_SURFACE)
+    "y30": lambda: S.bifurcation(30, 30),
+    "t90": lambda: S.bifurcation(90, 0, 1.0, 0.5, 1.0),
+    "out_of_plane": lambda: S.bifurcation(40, 40, 1.0, 0.8, 0.7, out_of_plane=45),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_synthetic_surface_meshes_valid_and_faithful(name, tmp_path, gmsh_api):
+    import igl
+
+    sk = CASES[name]()
+    V, F = tube_surface(sk)
+    path = tmp_path / f"{name}.stl"
+    write_stl(path, V, F)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = mesh_surface_file(path, order=1, n_el=2)
+    assert len(r.caps) == len(sk.terminals())
+    assert len(r.skeleton.junctions()) == len(sk.junctions())
+    q = gmsh_min_det_jac(gmsh_api, r.mesh, tmp_path / f"{name}.msh")
+    assert np.all(q > 0), f"{name}: {int((q <= 0).sum())} elements with minDetJac <= 0"
+    # every input vertex within 0.1 local radii of the mesh wall (caps excluded: their vertices
+    # lie in the mesh's cap planes), every wall node on the input
+    wall = np.unique(r.mesh.bfaces[r.mesh.bface_tag == 1])
+    x = r.mesh.points[wall]
+    d_nodes = np.sqrt(igl.point_mesh_squared_distance(x, V, F)[0]) / local_radius(r.skeleton, x)
+    assert d_nodes.max() <= 1e-6
+    d = np.sqrt(igl.point_mesh_squared_distance(V, r.mesh.points, wall_triangles(r.mesh))[0])
+    assert (d / local_radius(r.skeleton, V)).max() <= 0.1
+    assert r.report["fidelity"]["surface_to_wall"]["n_over"] == 0
