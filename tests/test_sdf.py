@@ -184,3 +184,19 @@ def test_wall_only_keeps_rim_nodes_off_the_caps(aorta):
         # still inside (negative), outside beyond the cap plane (positive)
         assert np.all(wall.value(x) < 0)
         assert np.all(wall.value(cap.centre[None] + 0.05 * cap.radius * cap.normal) > 0)
+
+
+def test_projection_into_a_plane_nearly_parallel_to_the_wall_converges():
+    """Near a sphere's pole the plane z = 0.995 is within 6 degrees of the wall's faces:
+    alternating projections (wall, plane, wall, ...) crawl there (residual 4e-3 after 100 steps);
+    with the step to where the face's plane meets the plane, the points converge onto the
+    circle where the plane cuts the (faceted) sphere."""
+    s = SignedDistanceSurface(*icosphere(4))
+    x = np.array([[0.02, 0.01, 0.995], [0.0, 0.03, 0.995], [-0.01, -0.005, 0.995]])
+    pr = s.project(x, scale=np.ones(3), plane_normal=np.tile([0.0, 0.0, 1.0], (3, 1)), max_iter=20)
+    assert pr.converged.all()
+    np.testing.assert_allclose(pr.points[:, 2], 0.995, atol=1e-15)
+    assert np.abs(s.value(pr.points)).max() <= 1e-9
+    # on the cut circle (radius sqrt(1 - 0.995^2) = 0.0999 on the sphere, a little less on its facets)
+    rho = np.linalg.norm(pr.points[:, :2], axis=1)
+    assert np.all((rho > 0.095) & (rho <= np.sqrt(1 - 0.995**2) + 1e-12))

@@ -218,11 +218,24 @@ class SignedDistanceSurface:
         y = x.copy()
         res = np.full(n, np.inf)
         active = np.arange(n)
+        wall_normals = self.face_normals if self._wall_ids is None else self.face_normals[self._wall_ids]
         for _ in range(max_iter):
-            ya = y[active]
-            c, _ = self._closest(ya, self._wall_tree, self._wallF)
+            ya, xa, Na = y[active], x[active], N[active]
+            c, i = self._closest(ya, self._wall_tree, self._wallF)
             # back into the plane through the start point
-            ynew = c - np.einsum("ij,ij->i", c - x[active], N[active])[:, None] * N[active]
+            ynew = c - np.einsum("ij,ij->i", c - xa, Na)[:, None] * Na
+            # or, where the wall's face is not parallel to the plane, straight to where the face's
+            # plane meets the plane (a Newton step: alternating alone crawls when they are nearly so)
+            nf = wall_normals[i]
+            g = np.einsum("ij,ij->i", nf, Na)
+            det = 1.0 - g * g
+            r1 = np.einsum("ij,ij->i", ya - c, nf)
+            r2 = np.einsum("ij,ij->i", ya - xa, Na)
+            l1 = (r1 - g * r2) / np.where(det > 1e-6, det, 1.0)
+            l2 = (r2 - g * r1) / np.where(det > 1e-6, det, 1.0)
+            z = ya - l1[:, None] * nf - l2[:, None] * Na
+            use = (det > 1e-6) & (np.linalg.norm(z - ya, axis=1) <= 0.5 * sc[active])
+            ynew[use] = z[use]
             res[active] = np.linalg.norm(ynew - c, axis=1)
             step = np.linalg.norm(ynew - ya, axis=1)
             y[active] = ynew
