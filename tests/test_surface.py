@@ -242,3 +242,27 @@ def test_capped_aorta_caps_match_open_version():
         assert min(d) < 1.0 * ca.radius
         assert cb.radius == pytest.approx(ca.radius, rel=0.1)
         assert np.dot(ca.normal, cb.normal) > 0.7  # vmtk cut the open iliacs ~35 deg off our axis cut
+
+
+def test_a_spike_on_a_rim_is_trimmed_before_capping():
+    """An open tube whose rim has a spike: a wall triangle (a, p, b) with two rim edges lying in
+    the rim's plane (as a plane cut leaves one). Capping it as it is would repeat the triangle in
+    the cap; trimmed, the tube is capped and closed, and the spike's corner p is gone."""
+    n, m = 24, 8
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    z = np.linspace(0, 4, m)
+    V = np.stack([np.tile(np.cos(t), m), np.tile(np.sin(t), m), np.repeat(z, n)], 1)
+    i, j = np.meshgrid(np.arange(n), np.arange(m - 1), indexing="ij")
+    a = j * n + i
+    b = j * n + (i + 1) % n
+    F = np.concatenate([np.stack([a, b, b + n], -1), np.stack([a, b + n, a + n], -1)]).reshape(-1, 3)
+    # the spike below rim edge (0, 1) of the ring z = 0, in the plane z = 0, pointing outwards
+    p = len(V)
+    V = np.vstack([V, [[1.3 * np.cos(t[0] / 2 + t[1] / 2), 1.3 * np.sin(t[0] / 2 + t[1] / 2), 0.0]]])
+    F = np.vstack([F, [[1, 0, p]]])
+    assert (edge_table(F)[2] == 1).sum() == 2 * n + 1  # the spike adds one rim edge
+    ps = prepare_surface((V, F))
+    assert_closed_oriented(ps.V, ps.F)
+    assert len(ps.caps) == 2
+    assert not np.any(np.all(np.isclose(ps.V, V[p]), axis=1))  # p trimmed away with its triangle
+    np.testing.assert_allclose([c.radius for c in ps.caps], 1.0, rtol=0.02)

@@ -22,6 +22,9 @@ CASES = {
     # within 1e-6 r (implicit.base.ON_SURFACE)
     "y30": lambda: S.bifurcation(30, 30),
     "t90": lambda: S.bifurcation(90, 0, 1.0, 0.5, 1.0),
+    # the cut of the thin daughter leaves a spike on its rim (a wall triangle with two rim edges,
+    # flat in the cap plane): its cap was non-manifold before the spike was trimmed
+    "y70_10": lambda: S.bifurcation(70, 10, 1.0, 0.4, 0.9),
     "out_of_plane": lambda: S.bifurcation(40, 40, 1.0, 0.8, 0.7, out_of_plane=45),
 }
 

@@ -112,11 +112,28 @@ def prepare_surface(
             V, F, n_cut = cut_dome_ends(V, F)
             loops = boundary_loops(F) if n_cut else []
     if loops:
+        F = trim_rim_ears(F)
+        V, F = clean.remove_unreferenced(V, F)
+        loops = boundary_loops(F)
         V, F, caps = cap_open_ends(V, F, loops)
     F = clean.orient_outward(V, F)
     for c in caps:
         c.normal = _outward_normal(V, F[c.faces], c.normal)
     return PreparedSurface(V=V, F=F, caps=caps, was_open=was_open)
+
+
+def trim_rim_ears(F: np.ndarray) -> np.ndarray:
+    """F without the wall triangles that have two edges on an open rim (a spike of the rim: its
+    three corners are consecutive rim vertices, so a cap would have to repeat it), repeated
+    until there are none (at most 8 passes); the rim then runs along the spike's third edge."""
+    for _ in range(8):
+        E, he2e, count = clean.edge_table(F)
+        on_rim = (count[he2e] == 1).reshape(-1, 3).sum(axis=1)
+        ear = on_rim == 2
+        if not ear.any():
+            break
+        F = F[~ear]
+    return F
 
 
 def boundary_loops(F: np.ndarray) -> list[np.ndarray]:
@@ -230,8 +247,10 @@ def cap_open_ends(
     newF = [F]
     caps: list[Cap] = []
     nv, nf = len(V), len(F)
+    E, _, _ = clean.edge_table(F)
     for lp, s in zip(loops, stats):
-        cv, cf = triangulate_loop(V, lp, s.centre, s.normal, nv)
+        on = np.isin(E, lp).all(axis=1)  # wall edges between two rim vertices: no cap diagonal there
+        cv, cf = triangulate_loop(V, lp, s.centre, s.normal, nv, forbidden={tuple(e) for e in np.sort(E[on], 1)})
         ids = np.arange(nf, nf + len(cf), dtype=np.int64)
         newV.append(cv)
         newF.append(cf)
@@ -275,13 +294,16 @@ def _plane_coords(P: np.ndarray, c: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def triangulate_loop(
-    V: np.ndarray, loop: np.ndarray, c: np.ndarray, n: np.ndarray, first_new: int
+    V: np.ndarray, loop: np.ndarray, c: np.ndarray, n: np.ndarray, first_new: int,
+    forbidden: set | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Planar cap for an oriented boundary loop: (new vertices (k, 3), triangles (j, 3)).
 
     The cap triangles traverse each rim edge opposite to the wall, so the closed surface stays
     consistently oriented. A fan from the centre is used when it is valid in the plane
-    (the rim is star-shaped around the centre); otherwise the loop is ear-clipped.
+    (the rim is star-shaped around the centre); otherwise the loop is ear-clipped, with no
+    diagonal along an edge in `forbidden` (sorted vertex-id pairs: edges the wall already has,
+    which a cap diagonal would make non-manifold).
     """
     a = loop
     b = np.roll(loop, -1)
@@ -291,11 +313,13 @@ def triangulate_loop(
     if np.all(cross > 0) or np.all(cross < 0):
         tris = np.stack([b, a, np.full_like(a, first_new)], axis=1)
         return c[None, :].copy(), tris
-    return np.zeros((0, 3)), ear_clip(uv, loop)
+    return np.zeros((0, 3)), ear_clip(uv, loop, forbidden)
 
 
-def ear_clip(uv: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    """Ear-clipping of a simple polygon uv (k, 2); triangles of ids, wound opposite to the loop."""
+def ear_clip(uv: np.ndarray, ids: np.ndarray, forbidden: set | None = None) -> np.ndarray:
+    """Ear-clipping of a simple polygon uv (k, 2); triangles of ids, wound opposite to the loop.
+    forbidden: sorted pairs of ids no diagonal may join (edges the surface has already)."""
+    forbidden = forbidden or set()
     area = 0.5 * np.sum(uv[:, 0] * np.roll(uv[:, 1], -1) - np.roll(uv[:, 0], -1) * uv[:, 1])
     sgn = 1.0 if area > 0 else -1.0
     idx = list(range(len(uv)))
@@ -313,6 +337,8 @@ def ear_clip(uv: np.ndarray, ids: np.ndarray) -> np.ndarray:
             a, b, c = Pp[i], P[i], Pn[i]
             others = np.delete(P, [(i - 1) % k, i, (i + 1) % k], axis=0)
             if len(others) and _points_in_triangle(others, a, b, c).any():
+                continue
+            if k > 3 and tuple(sorted((int(ids[idx[(i - 1) % k]]), int(ids[idx[(i + 1) % k]])))) in forbidden:
                 continue
             tris.append((idx[(i - 1) % k], idx[i], idx[(i + 1) % k]))
             del idx[i]
