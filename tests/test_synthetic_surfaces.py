@@ -29,12 +29,20 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+# closed, rounded ends (no rims): each is found and cut flat (surface.caps.cut_dome_ends)
+CLOSED = {
+    # the parent's blunt end: its geodesic extreme is on the end's rim, where the faces' normals
+    # point sideways; the end is found from its apex along the neighbourhood's axis (caps._apex)
+    "closed_y45": lambda: S.bifurcation(45, 45, 1.0, 0.9, 0.9),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES) + sorted(CLOSED))
 def test_synthetic_surface_meshes_valid_and_faithful(name, tmp_path, gmsh_api):
     import igl
 
-    sk = CASES[name]()
-    V, F = tube_surface(sk)
+    sk = (CASES | CLOSED)[name]()
+    V, F = tube_surface(sk, cut=None if name in CLOSED else 1.0)
     path = tmp_path / f"{name}.stl"
     write_stl(path, V, F)
     with warnings.catch_warnings():
@@ -44,6 +52,9 @@ def test_synthetic_surface_meshes_valid_and_faithful(name, tmp_path, gmsh_api):
     assert len(r.skeleton.junctions()) == len(sk.junctions())
     q = gmsh_min_det_jac(gmsh_api, r.mesh, tmp_path / f"{name}.msh")
     assert np.all(q > 0), f"{name}: {int((q <= 0).sum())} elements with minDetJac <= 0"
+    if name in CLOSED:  # the rounded ends are cut off: the report measures against what is left
+        assert r.report["fidelity"]["surface_to_wall"]["n_over"] == 0
+        return
     # every input vertex within 0.1 local radii of the mesh wall (caps excluded: their vertices
     # lie in the mesh's cap planes), every wall node on the input
     wall = np.unique(r.mesh.bfaces[r.mesh.bface_tag == 1])

@@ -432,6 +432,8 @@ DOME_MAX_TILT = 0.3        # wall along the cut: mean |n . axis| (0 = wall paral
 DOME_MAX_AREA = 4.0        # dome area / (pi r^2)
 DOME_MARGIN = 0.25         # cut this many radii beyond where the wall becomes tube-like
 TIP_RINGS = 6              # a tip is a geodesic-distance maximum over this many vertex rings
+APEX_REACH = 0.15          # an end's axis from the faces within this fraction of the way to the nearest other tip
+APEX_STEPS = 6             # ... re-centred on the furthest vertex along it at most this often
 
 
 def _vertex_graph(V: np.ndarray, F: np.ndarray):
@@ -460,7 +462,42 @@ def find_tips(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.r_[t0, cand[np.argsort(-D[cand])]].astype(np.int64)
 
 
-def _dome_cut(V, F, Fn, A, E, t) -> tuple[np.ndarray, np.ndarray, float] | None:
+def _apex(V, F, Fn, A, g, t: int, tips: np.ndarray) -> tuple[int, np.ndarray] | None:
+    """(apex vertex, axis into the vessel) of the end around tip t, from the faces within
+    APEX_REACH x (geodesic distance to the nearest other tip) of it: their area-weighted normal
+    is the end's outward axis, and the apex the vertex furthest along it. A geodesic extreme
+    can lie on the rim of a blunt end, where its own faces' normals point sideways."""
+    from scipy.sparse.csgraph import dijkstra
+
+    D = dijkstra(g, indices=int(t))
+    others = D[tips[tips != t]]
+    others = others[np.isfinite(others) & (others > 0)]
+    if not len(others):
+        return None
+    reach = APEX_REACH * others.min()
+    for _ in range(APEX_STEPS):  # re-centred on the apex: its neighbourhood becomes symmetric
+        near = D <= reach
+        faces = near[F].all(axis=1)
+        out = (Fn[faces] * A[faces, None]).sum(0)
+        if not faces.any() or np.linalg.norm(out) == 0:
+            return None
+        out /= np.linalg.norm(out)
+        cand = np.flatnonzero(near)
+        # the end's extreme near the neighbourhood's axis line (through its centroid, along
+        # out): from a blunt end's rim this steps towards the end's centre
+        w = V[cand] - (V[cand] * (A3 := np.bincount(F[faces].ravel(), np.repeat(A[faces], 3), len(V))[cand])[:, None]
+                       ).sum(0) / A3.sum()
+        along = w @ out
+        perp = np.linalg.norm(w - along[:, None] * out, axis=1)
+        apex = int(cand[np.argmax(along - 2.0 * perp)])
+        if apex == t:
+            break
+        t = apex
+        D = dijkstra(g, indices=t, limit=2 * reach)
+    return t, -out
+
+
+def _dome_cut(V, F, Fn, A, E, t, axis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float] | None:
     """Find where to cut the rounded end at tip vertex t.
 
     Walks a plane from the tip along the vessel axis (re-estimated from the cross-section
@@ -468,9 +505,12 @@ def _dome_cut(V, F, Fn, A, E, t) -> tuple[np.ndarray, np.ndarray, float] | None:
     axis pointing into the vessel) or None if t is not a vessel end.
     """
     h = float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
-    tri_t = np.flatnonzero((F == t).any(1))
-    a = -(Fn[tri_t] * A[tri_t, None]).sum(0)
-    a /= np.linalg.norm(a)
+    if axis is None:
+        tri_t = np.flatnonzero((F == t).any(1))
+        a = -(Fn[tri_t] * A[tri_t, None]).sum(0)
+        a /= np.linalg.norm(a)
+    else:
+        a = np.asarray(axis, dtype=float)
     total = A.sum()
     n = len(V)
     s = h
@@ -581,12 +621,21 @@ def cut_dome_ends(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     """
     removed = np.zeros(len(V), dtype=bool)
     n_cut = 0
-    for t in find_tips(V, F):
+    tips = find_tips(V, F)
+    for t in tips:
         if t >= len(removed) or removed[t]:
             continue
         Fn, A = face_normals(V, F)
         E, _, _ = clean.edge_table(F)
         cut = _dome_cut(V, F, Fn, A, E, t)
+        if cut is None:  # perhaps a blunt end's rim: from its apex, along its axis
+            apex = _apex(V, F, Fn, A, _vertex_graph(V, F)[2], t, tips[tips < len(removed)])
+            if apex is not None and not removed[apex[0]]:
+                cut = _dome_cut(V, F, Fn, A, E, apex[0], axis=apex[1])
+            if cut is not None:  # again along the axis the walk found, from the end's extreme on it
+                ids, _, a1 = cut
+                t2 = int(ids[np.argmax(V[ids] @ -a1)])
+                cut = _dome_cut(V, F, Fn, A, E, t2, axis=a1) or cut
         if cut is None:
             continue
         region_ids, p0, a = cut
