@@ -57,3 +57,24 @@ def structured_hex_mesh(n: int, order: int, warp: float = 0.0, bend: float = 0.0
     return HexMesh(points=pts, cells=cells, order=p, cell_block=block,
                    bfaces=np.concatenate(bf), bface_tag=np.concatenate(tags),
                    tag_names=dict(TAG_NAMES), cell_region=region, region_names=names)
+
+
+def tube(R: float = 1.0, L: float = 6.0, n: int = 24, m: int = 12, z0: float = 0.0, shift=(0.0, 0.0, 0.0),
+         capped: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulated cylinder along z from z0 to z0 + L (radius R, n vertices around, m rings),
+    outward oriented; open at both ends, or closed by a fan cap from each end's centre."""
+    th = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    z = z0 + np.linspace(0.0, L, m)
+    V = np.stack([np.tile(R * np.cos(th), m), np.tile(R * np.sin(th), m), np.repeat(z, n)], axis=1)
+    i = np.arange(m - 1)[:, None] * n
+    j = np.arange(n)[None, :]
+    jn = (j + 1) % n
+    a, b, c, d = (i + j).ravel(), (i + jn).ravel(), (i + n + jn).ravel(), (i + n + j).ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    if capped:
+        V = np.vstack([V, [0, 0, z0], [0, 0, z0 + L]])
+        c0, c1 = len(V) - 2, len(V) - 1
+        j, jn = j.ravel(), jn.ravel()
+        F = np.concatenate([F, np.stack([np.full(n, c0), jn, j], 1),
+                            np.stack([np.full(n, c1), (m - 1) * n + j, (m - 1) * n + jn], 1)])
+    return V + np.asarray(shift), F

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from meshfactory import tube
 from vesselhex.ellipse import mvee
 from vesselhex.errors import InputError, OptionError
 
@@ -120,21 +121,8 @@ from vesselhex.sections import lumen_boundary, plane_frame, plane_section, secti
 
 
 def _tube(R: float, L: float, n: int, m: int, shift=(0.0, 0.0, 0.0), capped: bool = True):
-    """Closed, outward-oriented cylinder along z (radius R, length L, n around, m rings)."""
-    th = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
-    z = np.linspace(-L / 2, L / 2, m)
-    V = np.stack([np.tile(R * np.cos(th), m), np.tile(R * np.sin(th), m), np.repeat(z, n)], axis=1)
-    i = np.arange(m - 1)[:, None] * n
-    j = np.arange(n)[None, :]
-    jn = (j + 1) % n
-    a, b, c, d = (i + j).ravel(), (i + jn).ravel(), (i + n + jn).ravel(), (i + n + j).ravel()
-    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    if capped:
-        V = np.vstack([V, [0, 0, -L / 2], [0, 0, L / 2]])
-        c0, c1 = len(V) - 2, len(V) - 1
-        j, jn = j.ravel(), jn.ravel()
-        F = np.concatenate([F, np.stack([np.full(n, c0), jn, j], 1), np.stack([np.full(n, c1), (m - 1) * n + j, (m - 1) * n + jn], 1)])
-    return V + np.asarray(shift), F
+    """Closed (or open), outward-oriented cylinder along z centred at z = 0."""
+    return tube(R, L, n, m, z0=-L / 2, shift=shift, capped=capped)
 
 
 def _torus(Rc: float, r: float, n: int, m: int):

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import data_path
+from meshfactory import tube as cylinder
 from vesselhex.fidelity import describe, far_message, local_radius, mesh_volume, wall_fidelity
 from vesselhex.io.msh import write_msh
 from vesselhex.skeleton.graph import Skeleton
@@ -23,21 +24,9 @@ R, L, N_AROUND, N_ALONG = 1.0, 8.0, 128, 65
 
 def closed_tube(tmp_path):
     """A closed, outward triangulated cylinder (radius R, length L, fan caps) as an STL file."""
-    t = np.linspace(0, 2 * np.pi, N_AROUND, endpoint=False)
-    z = np.linspace(0, L, N_ALONG)
-    V = np.stack([np.tile(R * np.cos(t), N_ALONG), np.tile(R * np.sin(t), N_ALONG), np.repeat(z, N_AROUND)], 1)
-    i, j = np.meshgrid(np.arange(N_AROUND), np.arange(N_ALONG - 1), indexing="ij")
-    a = j * N_AROUND + i
-    b = j * N_AROUND + (i + 1) % N_AROUND
-    F = [np.stack([a, b, b + N_AROUND], -1).reshape(-1, 3), np.stack([a, b + N_AROUND, a + N_AROUND], -1).reshape(-1, 3)]
-    c0, c1 = len(V), len(V) + 1
-    V = np.vstack([V, [[0, 0, 0], [0, 0, L]]])
-    k = np.arange(N_AROUND)
-    F.append(np.stack([np.full(N_AROUND, c0), (k + 1) % N_AROUND, k], 1))
-    top = (N_ALONG - 1) * N_AROUND
-    F.append(np.stack([np.full(N_AROUND, c1), top + k, top + (k + 1) % N_AROUND], 1))
+    V, F = cylinder(R, L, N_AROUND, N_ALONG, capped=True)
     path = tmp_path / "tube.stl"
-    meshio.write_points_cells(str(path), V, [("triangle", np.concatenate(F))])
+    meshio.write_points_cells(str(path), V, [("triangle", F)])
     return path
 
 

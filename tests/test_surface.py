@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import data_path
+from meshfactory import tube
 from vesselhex.errors import InputError
 from vesselhex.surface import prepare_surface, read_surface
 from vesselhex.surface.caps import boundary_loops
@@ -249,13 +250,8 @@ def test_a_spike_on_a_rim_is_trimmed_before_capping():
     the rim's plane (as a plane cut leaves one). Capping it as it is would repeat the triangle in
     the cap; trimmed, the tube is capped and closed, and the spike's corner p is gone."""
     n, m = 24, 8
+    V, F = tube(1.0, 4.0, n, m)
     t = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    z = np.linspace(0, 4, m)
-    V = np.stack([np.tile(np.cos(t), m), np.tile(np.sin(t), m), np.repeat(z, n)], 1)
-    i, j = np.meshgrid(np.arange(n), np.arange(m - 1), indexing="ij")
-    a = j * n + i
-    b = j * n + (i + 1) % n
-    F = np.concatenate([np.stack([a, b, b + n], -1), np.stack([a, b + n, a + n], -1)]).reshape(-1, 3)
     # the spike below rim edge (0, 1) of the ring z = 0, in the plane z = 0, pointing outwards
     p = len(V)
     V = np.vstack([V, [[1.3 * np.cos(t[0] / 2 + t[1] / 2), 1.3 * np.sin(t[0] / 2 + t[1] / 2), 0.0]]])

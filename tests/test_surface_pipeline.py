@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from conftest import data_path
+from meshfactory import tube
 from vesselhex import cli
 from vesselhex.fidelity import local_radius, wall_fidelity, wall_triangles
 from vesselhex.io.msh import write_msh
@@ -184,14 +185,7 @@ def test_metres_and_millimetres_give_the_same_mesh(tmpdir_str):
 
 # ------------------------------------------------------------------------------ bad surfaces
 def _tube(n_around=24, n_along=12, r=1.0, length=6.0, offset=(0.0, 0.0, 0.0)):
-    t = np.linspace(0, 2 * np.pi, n_around, endpoint=False)
-    z = np.linspace(0, length, n_along)
-    V = np.stack([np.tile(r * np.cos(t), n_along), np.tile(r * np.sin(t), n_along), np.repeat(z, n_around)], 1)
-    i, j = np.meshgrid(np.arange(n_around), np.arange(n_along - 1), indexing="ij")
-    a = j * n_around + i
-    b = j * n_around + (i + 1) % n_around
-    F = np.concatenate([np.stack([a, b, b + n_around], -1), np.stack([a, b + n_around, a + n_around], -1)]).reshape(-1, 3)
-    return V + np.asarray(offset), F
+    return tube(r, length, n_around, n_along, shift=offset)
 
 
 def _sphere():
