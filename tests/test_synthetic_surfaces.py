@@ -26,6 +26,9 @@ CASES = {
     # flat in the cap plane): its cap was non-manifold before the spike was trimmed
     "y70_10": lambda: S.bifurcation(70, 10, 1.0, 0.4, 0.9),
     "out_of_plane": lambda: S.bifurcation(40, 40, 1.0, 0.8, 0.7, out_of_plane=45),
+    # at p = 1 untangling left 2 junction elements positive at their corners but folded inside
+    # (gmsh's minDetJac < 0); the linear stage is now followed by the true-Jacobian one there
+    "y45": lambda: S.bifurcation(45, 45, 1.0, 0.9, 0.9),
 }
 
 
