@@ -313,11 +313,13 @@ def test_bad_options_raise():
 
 
 class _FailingCylinder(CylinderSurface):
-    """Reports non-convergence for points with x > 0.5 (beyond the wall's reach)."""
+    """Reports non-convergence, far from the surface, for points with x > 0.8 (beyond the
+    wall's reach). (A projection within ON_SURFACE of the surface counts as placed anyway.)"""
 
     def project(self, x, scale=None, plane_normal=None, tol=1e-9) -> Projection:
         p = super().project(x, scale, plane_normal, tol)
-        return Projection(p.points, p.converged & (p.points[:, 0] < 0.8), p.residual)
+        ok = p.converged & (p.points[:, 0] < 0.8)
+        return Projection(p.points, ok, np.where(ok, p.residual, np.inf))
 
 
 def test_failed_projection_raises_with_block_ids():
