@@ -122,9 +122,10 @@ def _untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: f
         if rep["after"] and surface is not None:
             slid = untangle_linear(sub, layers, max_iter, surface=surface, time_limit=0.5 * left(), pinned=pinned)
             rep = {**slid, "before": rep["before"], "slid": True}
-        if not rep["after"] and np.any(curved_validity(sub) <= 0):
-            # positive corners, but det J of the trilinear map dips below 0 inside (the Bezier
-            # bound, gmsh's criterion): through the true Jacobian, as curved elements are
+        if np.any(curved_validity(sub) <= 0):
+            # folds left, or positive corners but det J of the trilinear map dipping below 0
+            # inside (the Bezier bound, gmsh's criterion): through the true Jacobian, as curved
+            # elements are
             rep = {**untangle_curved(sub, layers, max_iter, time_limit=left(), pinned=pinned, surface=surface),
                    "corners": rep}
     else:
