@@ -13,6 +13,7 @@ Also the mesh volume (Gauss quadrature of det J) against the capped surface's en
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from vesselhex.mesh.hexmesh import HexMesh
@@ -59,26 +60,67 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> tuple
     return a + u[:, None] * (V[F[f, 1]] - a) + v[:, None] * (V[F[f, 2]] - a), f
 
 
+@njit(parallel=True, cache=True)
+def _volume_kernel(points, cells, Vm, D, w, out):  # pragma: no cover (compiled)
+    """Per element: Gauss quadrature of det J by sum factorisation (i, then j, then k)."""
+    q, n = Vm.shape
+    for e in prange(cells.shape[0]):
+        X = np.empty((n, n, n, 3))
+        for k in range(n):
+            for j in range(n):
+                for i in range(n):
+                    node = cells[e, i + n * j + n * n * k]
+                    for d in range(3):
+                        X[k, j, i, d] = points[node, d]
+        A0 = np.zeros((n, n, q, 3))  # value along i
+        A1 = np.zeros((n, n, q, 3))  # derivative along i
+        for k in range(n):
+            for j in range(n):
+                for a in range(q):
+                    for i in range(n):
+                        for d in range(3):
+                            A0[k, j, a, d] += Vm[a, i] * X[k, j, i, d]
+                            A1[k, j, a, d] += D[a, i] * X[k, j, i, d]
+        B00 = np.zeros((n, q, q, 3))
+        B01 = np.zeros((n, q, q, 3))  # derivative along j
+        B10 = np.zeros((n, q, q, 3))  # derivative along i
+        for k in range(n):
+            for b in range(q):
+                for a in range(q):
+                    for j in range(n):
+                        for d in range(3):
+                            B00[k, b, a, d] += Vm[b, j] * A0[k, j, a, d]
+                            B01[k, b, a, d] += D[b, j] * A0[k, j, a, d]
+                            B10[k, b, a, d] += Vm[b, j] * A1[k, j, a, d]
+        total = 0.0
+        for c in range(q):
+            for b in range(q):
+                for a in range(q):
+                    xi = np.zeros(3)
+                    xj = np.zeros(3)
+                    xk = np.zeros(3)
+                    for k in range(n):
+                        for d in range(3):
+                            xi[d] += Vm[c, k] * B10[k, b, a, d]
+                            xj[d] += Vm[c, k] * B01[k, b, a, d]
+                            xk[d] += D[c, k] * B00[k, b, a, d]
+                    det = (xi[0] * (xj[1] * xk[2] - xj[2] * xk[1]) + xi[1] * (xj[2] * xk[0] - xj[0] * xk[2])
+                           + xi[2] * (xj[0] * xk[1] - xj[1] * xk[0]))
+                    total += w[a] * w[b] * w[c] * det
+        out[e] = total
+
+
 def mesh_volume(mesh: HexMesh) -> float:
     """Volume of a Lagrange hex mesh: Gauss-Legendre quadrature of det J, exact for its degree
-    (3p - 1 per direction: ceil(3p / 2) points)."""
-    from vesselhex.quality import CHUNK, _along, _frame_measures, lagrange_matrices
+    (3p - 1 per direction: ceil(3p / 2) points); det J w.r.t. the reference cube [-1, 1]^3."""
+    from vesselhex.quality import lagrange_matrices
 
-    p = mesh.order
-    n = p + 1
-    x, w = np.polynomial.legendre.leggauss((3 * p + 1) // 2)
-    Vm, D = lagrange_matrices(p, x)
-    W = (w[:, None, None] * w[None, :, None] * w[None, None, :]).ravel()  # (k, j, i) order; symmetric
-    total = 0.0
-    for lo in range(0, mesh.n_cells, CHUNK):
-        X = np.moveaxis(mesh.points[mesh.cells[lo:lo + CHUNK]], -1, 0).reshape(3, -1, n, n, n)
-        Xi = _along(_along(_along(X, D, 0), Vm, 1), Vm, 2)
-        Xj = _along(_along(_along(X, Vm, 0), D, 1), Vm, 2)
-        Xk = _along(_along(_along(X, Vm, 0), Vm, 1), D, 2)
-        c = X.shape[1]
-        det, _ = _frame_measures(*(a.reshape(3, c, -1) for a in (Xi, Xj, Xk)))
-        total += float((det @ W).sum())
-    return total
+    x, w = np.polynomial.legendre.leggauss((3 * mesh.order + 1) // 2)
+    Vm, D = lagrange_matrices(mesh.order, x)
+    out = np.empty(mesh.n_cells)
+    _volume_kernel(np.ascontiguousarray(mesh.points, dtype=np.float64), np.ascontiguousarray(mesh.cells),
+                   np.ascontiguousarray(Vm), np.ascontiguousarray(D), w, out)
+    return float(out.sum())
 
 
 def enclosed_volume(V: np.ndarray, F: np.ndarray) -> float:
@@ -165,8 +207,9 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
 def describe(fid: dict) -> str:
     """One line for a summary: the input-to-mesh distances and the volume ratio."""
     s = fid["surface_to_wall"]
-    line = (f"input wall to mesh wall max {s['max']:.3f} r, 99.9% {s['p999']:.3f} r, median {s['median']:.4f} r; "
-            f"volume {fid['volume_ratio']:.4f} x the surface's")
+    line = f"input wall to mesh wall max {s['max']:.3f} r, 99.9% {s['p999']:.3f} r, median {s['median']:.4f} r"
+    if fid.get("volume_ratio") is not None:
+        line += f"; volume {fid['volume_ratio']:.4f} x the surface's"
     if s["n_over"]:
         line += f"; {s['n_over']} of {s['n']:,d} samples > {fid['tol']:g} r"
     return line
