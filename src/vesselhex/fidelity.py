@@ -17,6 +17,7 @@ from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from vesselhex.mesh.hexmesh import HexMesh
+from vesselhex.quality import element_lattice
 from vesselhex.skeleton.graph import Skeleton
 
 TOL = 0.1              # local radii: input wall samples further from the mesh wall are reported
@@ -65,13 +66,7 @@ def _volume_kernel(points, cells, Vm, D, w, out):  # pragma: no cover (compiled)
     """Per element: Gauss quadrature of det J by sum factorisation (i, then j, then k)."""
     q, n = Vm.shape
     for e in prange(cells.shape[0]):
-        X = np.empty((n, n, n, 3))
-        for k in range(n):
-            for j in range(n):
-                for i in range(n):
-                    node = cells[e, i + n * j + n * n * k]
-                    for d in range(3):
-                        X[k, j, i, d] = points[node, d]
+        X = element_lattice(points, cells, e, n)
         A0 = np.zeros((n, n, q, 3))  # value along i
         A1 = np.zeros((n, n, q, 3))  # derivative along i
         for k in range(n):

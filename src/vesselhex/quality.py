@@ -140,19 +140,26 @@ def _frame_measures(a: np.ndarray, b: np.ndarray, c: np.ndarray):
     return det, np.divide(det, den, out=np.zeros_like(det), where=den > 0)
 
 
+@njit(cache=True)
+def element_lattice(points, cells, e, n):  # pragma: no cover (compiled)
+    """(n, n, n, 3) node coordinates X[k, j, i] of element e (tensor order, i fastest)."""
+    X = np.empty((n, n, n, 3))
+    for k in range(n):
+        for j in range(n):
+            for i in range(n):
+                q = cells[e, i + n * j + n * n * k]
+                for d in range(3):
+                    X[k, j, i, d] = points[q, d]
+    return X
+
+
 @njit(parallel=True, cache=True, fastmath=False)
 def _nodes_kernel(points, cells, D, sj, dmin, dmax):  # pragma: no cover (compiled)
     """Jacobian columns at the element's own nodes: dX/dxi at node (i, j, k) is
     sum_m D[i, m] X[k, j, m] (and likewise along j, k); minimum scaled det, min/max det."""
     n = D.shape[0]
     for e in prange(cells.shape[0]):
-        X = np.empty((n, n, n, 3))
-        for k in range(n):
-            for j in range(n):
-                for i in range(n):
-                    q = cells[e, i + n * j + n * n * k]
-                    for d in range(3):
-                        X[k, j, i, d] = points[q, d]
+        X = element_lattice(points, cells, e, n)
         smin = np.inf
         mn = np.inf
         mx = -np.inf
