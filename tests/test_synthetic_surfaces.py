@@ -37,6 +37,10 @@ CLOSED = {
     # the parent's blunt end: its geodesic extreme is on the end's rim, where the faces' normals
     # point sideways; the end is found from its apex along the neighbourhood's axis (caps._apex)
     "closed_y45": lambda: S.bifurcation(45, 45, 1.0, 0.9, 0.9),
+    # the thin side branch's blunt end: normals around its rim are too few and lopsided; found
+    # from the shape of the tube behind it (caps._apex_by_shape), measured on the surface as it
+    # was before the other ends were cut
+    "closed_t90": lambda: S.bifurcation(90, 0, 1.0, 0.5, 1.0),
 }
 
 

@@ -433,6 +433,7 @@ DOME_MAX_AREA = 4.0        # dome area / (pi r^2)
 DOME_MARGIN = 0.25         # cut this many radii beyond where the wall becomes tube-like
 TIP_RINGS = 6              # a tip is a geodesic-distance maximum over this many vertex rings
 APEX_REACH = 0.15          # an end's axis from the faces within this fraction of the way to the nearest other tip
+SHAPE_REACH = 0.3          # ... or from the shape of the surface within this fraction
 APEX_STEPS = 6             # ... re-centred on the furthest vertex along it at most this often
 
 
@@ -495,6 +496,33 @@ def _apex(V, F, Fn, A, g, t: int, tips: np.ndarray) -> tuple[int, np.ndarray] | 
         t = apex
         D = dijkstra(g, indices=t, limit=2 * reach)
     return t, -out
+
+
+def _apex_by_shape(V, F, Fn, A, g, t: int, tips: np.ndarray) -> tuple[int, np.ndarray] | None:
+    """(apex vertex, axis into the vessel) of the end around tip t from the shape of the surface
+    within SHAPE_REACH x (geodesic distance to the nearest other tip): a stretch of tube whose
+    longest principal axis (area-weighted vertex positions) is the vessel's; the apex is the
+    vertex furthest along it. For thin branches, where the normals' neighbourhood is too short."""
+    from scipy.sparse.csgraph import dijkstra
+
+    D = dijkstra(g, indices=int(t))
+    others = D[tips[tips != t]]
+    others = others[np.isfinite(others) & (others > 0)]
+    if not len(others):
+        return None
+    near = np.flatnonzero(D <= SHAPE_REACH * others.min())
+    if len(near) < 10:
+        return None
+    w = np.zeros(len(V))
+    np.add.at(w, F.ravel(), np.repeat(A, 3))
+    w = w[near] / w[near].sum()
+    c = (V[near] * w[:, None]).sum(0)
+    X = V[near] - c
+    evals, evecs = np.linalg.eigh((X * w[:, None]).T @ X)
+    axis = evecs[:, -1]
+    if (V[t] - c) @ axis < 0:
+        axis = -axis
+    return int(near[np.argmax(V[near] @ axis)]), -axis
 
 
 def _dome_cut(V, F, Fn, A, E, t, axis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float] | None:
@@ -622,6 +650,7 @@ def cut_dome_ends(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     removed = np.zeros(len(V), dtype=bool)
     n_cut = 0
     tips = find_tips(V, F)
+    V0, F0, g0 = V, F, None
     for t in tips:
         if t >= len(removed) or removed[t]:
             continue
@@ -629,9 +658,15 @@ def cut_dome_ends(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray,
         E, _, _ = clean.edge_table(F)
         cut = _dome_cut(V, F, Fn, A, E, t)
         if cut is None:  # perhaps a blunt end's rim: from its apex, along its axis
-            apex = _apex(V, F, Fn, A, _vertex_graph(V, F)[2], t, tips[tips < len(removed)])
-            if apex is not None and not removed[apex[0]]:
-                cut = _dome_cut(V, F, Fn, A, E, apex[0], axis=apex[1])
+            if g0 is None:  # on the surface before any cut (the other ends' tips are on it)
+                g0 = _vertex_graph(V0, F0)[2]
+                Fn0, A0 = face_normals(V0, F0)
+            for find in (_apex, _apex_by_shape):
+                apex = find(V0, F0, Fn0, A0, g0, t, tips)
+                if apex is not None and not removed[apex[0]]:
+                    cut = _dome_cut(V, F, Fn, A, E, apex[0], axis=apex[1])
+                if cut is not None:
+                    break
             if cut is not None:  # again along the axis the walk found, from the end's extreme on it
                 ids, _, a1 = cut
                 t2 = int(ids[np.argmax(V[ids] @ -a1)])
