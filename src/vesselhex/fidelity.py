@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 from vesselhex.mesh.hexmesh import HexMesh
 from vesselhex.quality import element_lattice
 from vesselhex.skeleton.graph import Skeleton
+from vesselhex.surface.clean import signed_volume
 
 TOL = 0.1              # local radii: input wall samples further from the mesh wall are reported
 N_SAMPLES = 20_000     # input wall samples
@@ -118,11 +119,6 @@ def mesh_volume(mesh: HexMesh) -> float:
     return float(out.sum())
 
 
-def enclosed_volume(V: np.ndarray, F: np.ndarray) -> float:
-    """Signed volume enclosed by a closed, outward-oriented triangulation."""
-    return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
-
-
 class _Inverted:
     """The implicit surface with its sign flipped: rays then run from the solid into the lumen."""
 
@@ -173,11 +169,10 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     d_nodes = np.sqrt(igl.point_mesh_squared_distance(xn, V, Fw)[0]) / local_radius(skeleton, xn)
     if samples is None:
         s, f = sample_surface(V, Fw, n_samples, seed)
-        nrm = np.cross(V[Fw[f, 1]] - V[Fw[f, 0]], V[Fw[f, 2]] - V[Fw[f, 0]])
     else:
         s = np.asarray(samples, dtype=np.float64)
-        _, fi, _ = igl.point_mesh_squared_distance(s, V, Fw)
-        nrm = np.cross(V[Fw[fi, 1]] - V[Fw[fi, 0]], V[Fw[fi, 2]] - V[Fw[fi, 0]])
+        f = igl.point_mesh_squared_distance(s, V, Fw)[1]
+    nrm = np.cross(V[Fw[f, 1]] - V[Fw[f, 0]], V[Fw[f, 2]] - V[Fw[f, 0]])
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     r = local_radius(skeleton, s)
     d = np.sqrt(igl.point_mesh_squared_distance(s, mesh.points, wall_triangles(mesh))[0]) / r
@@ -195,7 +190,7 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
                             "median": float(np.median(d)), "n_over": int(len(over)), "n": int(len(d))},
         "tol": float(tol),
         "far": far,
-        "volume_ratio": mesh_volume(mesh) / enclosed_volume(V, np.asarray(F)),
+        "volume_ratio": mesh_volume(mesh) / signed_volume(V, np.asarray(F)),
     }
 
 

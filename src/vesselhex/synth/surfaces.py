@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from vesselhex.skeleton.graph import Skeleton
+from vesselhex.surface import clean
 
 MAX_GRID = 40_000_000  # grid points; the spacing grows beyond it
 
@@ -46,9 +47,5 @@ def tube_surface(skeleton: Skeleton, spacing: float = 0.15, cut: float | None = 
             region = np.zeros(len(V), dtype=bool)
             region[np.unique(F[(near & ((V - p0) @ u > 0))[F].any(axis=1)])] = True
             V, F = _plane_split(V, F, region, p0, -u, h)
-    used = np.unique(F)
-    remap = np.full(len(V), -1, dtype=np.int64)
-    remap[used] = np.arange(len(used))
-    V, F = V[used], remap[F]
-    vol = np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum()
-    return V, (F if vol > 0 else F[:, ::-1].copy())
+    V, F = clean.remove_unreferenced(V, F)
+    return V, clean.orient_outward(V, F)
