@@ -463,19 +463,31 @@ def find_tips(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.r_[t0, cand[np.argsort(-D[cand])]].astype(np.int64)
 
 
-def _apex(V, F, Fn, A, g, t: int, tips: np.ndarray) -> tuple[int, np.ndarray] | None:
-    """(apex vertex, axis into the vessel) of the end around tip t, from the faces within
-    APEX_REACH x (geodesic distance to the nearest other tip) of it: their area-weighted normal
-    is the end's outward axis, and the apex the vertex furthest along it. A geodesic extreme
-    can lie on the rim of a blunt end, where its own faces' normals point sideways."""
+def _tip_distances(g, t: int, tips: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """(geodesic distances (n,) from vertex t, distance to the nearest other tip), or None when
+    no other tip is reachable: the scale of the end's neighbourhood for _apex / _apex_by_shape."""
     from scipy.sparse.csgraph import dijkstra
 
     D = dijkstra(g, indices=int(t))
     others = D[tips[tips != t]]
     others = others[np.isfinite(others) & (others > 0)]
-    if not len(others):
-        return None
-    reach = APEX_REACH * others.min()
+    return (D, float(others.min())) if len(others) else None
+
+
+def _vertex_weights(F: np.ndarray, A: np.ndarray, n: int) -> np.ndarray:
+    """(n,) sum of the areas A of the triangles F at each of n vertices."""
+    return np.bincount(F.ravel(), np.repeat(A, 3), n)
+
+
+def _apex(V, F, Fn, A, g, t: int, D: np.ndarray, nearest: float) -> tuple[int, np.ndarray] | None:
+    """(apex vertex, axis into the vessel) of the end around tip t, from the faces within
+    APEX_REACH x nearest (the geodesic distance to the nearest other tip; D: distances from t)
+    of it: their area-weighted normal is the end's outward axis, and the apex the vertex
+    furthest along it. A geodesic extreme can lie on the rim of a blunt end, where its own
+    faces' normals point sideways."""
+    from scipy.sparse.csgraph import dijkstra
+
+    reach = APEX_REACH * nearest
     for _ in range(APEX_STEPS):  # re-centred on the apex: its neighbourhood becomes symmetric
         near = D <= reach
         faces = near[F].all(axis=1)
@@ -486,8 +498,8 @@ def _apex(V, F, Fn, A, g, t: int, tips: np.ndarray) -> tuple[int, np.ndarray] | 
         cand = np.flatnonzero(near)
         # the end's extreme near the neighbourhood's axis line (through its centroid, along
         # out): from a blunt end's rim this steps towards the end's centre
-        w = V[cand] - (V[cand] * (A3 := np.bincount(F[faces].ravel(), np.repeat(A[faces], 3), len(V))[cand])[:, None]
-                       ).sum(0) / A3.sum()
+        wv = _vertex_weights(F[faces], A[faces], len(V))[cand]
+        w = V[cand] - (V[cand] * wv[:, None]).sum(0) / wv.sum()
         along = w @ out
         perp = np.linalg.norm(w - along[:, None] * out, axis=1)
         apex = int(cand[np.argmax(along - 2.0 * perp)])
@@ -498,28 +510,19 @@ def _apex(V, F, Fn, A, g, t: int, tips: np.ndarray) -> tuple[int, np.ndarray] | 
     return t, -out
 
 
-def _apex_by_shape(V, F, Fn, A, g, t: int, tips: np.ndarray) -> tuple[int, np.ndarray] | None:
+def _apex_by_shape(V, F, Fn, A, g, t: int, D: np.ndarray, nearest: float) -> tuple[int, np.ndarray] | None:
     """(apex vertex, axis into the vessel) of the end around tip t from the shape of the surface
-    within SHAPE_REACH x (geodesic distance to the nearest other tip): a stretch of tube whose
-    longest principal axis (area-weighted vertex positions) is the vessel's; the apex is the
-    vertex furthest along it. For thin branches, where the normals' neighbourhood is too short."""
-    from scipy.sparse.csgraph import dijkstra
-
-    D = dijkstra(g, indices=int(t))
-    others = D[tips[tips != t]]
-    others = others[np.isfinite(others) & (others > 0)]
-    if not len(others):
-        return None
-    near = np.flatnonzero(D <= SHAPE_REACH * others.min())
+    within SHAPE_REACH x nearest (as _apex): a stretch of tube whose longest principal axis
+    (area-weighted vertex positions) is the vessel's; the apex is the vertex furthest along it.
+    For thin branches, where the normals' neighbourhood is too short."""
+    near = np.flatnonzero(D <= SHAPE_REACH * nearest)
     if len(near) < 10:
         return None
-    w = np.zeros(len(V))
-    np.add.at(w, F.ravel(), np.repeat(A, 3))
-    w = w[near] / w[near].sum()
+    w = _vertex_weights(F, A, len(V))[near]
+    w = w / w.sum()
     c = (V[near] * w[:, None]).sum(0)
     X = V[near] - c
-    evals, evecs = np.linalg.eigh((X * w[:, None]).T @ X)
-    axis = evecs[:, -1]
+    axis = np.linalg.eigh((X * w[:, None]).T @ X)[1][:, -1]
     if (V[t] - c) @ axis < 0:
         axis = -axis
     return int(near[np.argmax(V[near] @ axis)]), -axis
@@ -661,8 +664,9 @@ def cut_dome_ends(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray,
             if g0 is None:  # on the surface before any cut (the other ends' tips are on it)
                 g0 = _vertex_graph(V0, F0)[2]
                 Fn0, A0 = face_normals(V0, F0)
-            for find in (_apex, _apex_by_shape):
-                apex = find(V0, F0, Fn0, A0, g0, t, tips)
+            dist = _tip_distances(g0, t, tips)
+            for find in (_apex, _apex_by_shape) if dist is not None else ():
+                apex = find(V0, F0, Fn0, A0, g0, t, *dist)
                 if apex is not None and not removed[apex[0]]:
                     cut = _dome_cut(V, F, Fn, A, E, apex[0], axis=apex[1])
                 if cut is not None:
