@@ -585,12 +585,14 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
         hbranch.append(np.full(len(h), b))
 
     # --- junction blocks
-    v0 = nv + np.cumsum([0] + [junction_vertex_count(len(info["order"]), opt.junction_layers) for info in jinfo])
+    # built side by side, each numbering its new vertices from `first` (it refers to no other
+    # junction's): renumbered after the ones before it
+    first = nv
     built = _batched_rays(surface, [
         _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2, sec_rad, R,
-                         int(v0[jn]), layers=opt.junction_layers) for jn, info in enumerate(jinfo)])
+                         first, layers=opt.junction_layers) for info in jinfo])
     for jn, (info, (jv, jh)) in enumerate(zip(jinfo, built)):
-        assert nv == v0[jn] and len(jv) == v0[jn + 1] - v0[jn]
+        jh = np.where(jh >= first, jh + (nv - first), jh)
         vertices.append(jv)
         scale.append(np.full(len(jv), float(R[info["point"]])))
         nv += len(jv)
@@ -1027,12 +1029,6 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
                 changed = True
         if not changed:
             break
-
-
-def junction_vertex_count(n_branches: int, layers: int) -> int:
-    """New vertices of one junction (_junction_blocks): the reference line (5), 6 per middle
-    half-section, and with four layers 5 + 2 x 6 per branch for the intermediate half-sections."""
-    return 5 + 6 * n_branches + (17 * n_branches if layers == 4 else 0)
 
 
 def _batched_rays(surface, steps: list) -> list:
