@@ -17,7 +17,7 @@ from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from vesselhex.mesh.hexmesh import HexMesh
-from vesselhex.quality import element_lattice
+from vesselhex.quality import det_components, element_lattice
 from vesselhex.skeleton.graph import Skeleton
 from vesselhex.surface.clean import signed_volume
 
@@ -89,19 +89,19 @@ def _volume_kernel(points, cells, Vm, D, w, out):  # pragma: no cover (compiled)
                             B01[k, b, a, d] += D[b, j] * A0[k, j, a, d]
                             B10[k, b, a, d] += Vm[b, j] * A1[k, j, a, d]
         total = 0.0
+        xi, xj, xk = np.empty(3), np.empty(3), np.empty(3)
         for c in range(q):
             for b in range(q):
                 for a in range(q):
-                    xi = np.zeros(3)
-                    xj = np.zeros(3)
-                    xk = np.zeros(3)
+                    xi[:] = 0.0
+                    xj[:] = 0.0
+                    xk[:] = 0.0
                     for k in range(n):
                         for d in range(3):
                             xi[d] += Vm[c, k] * B10[k, b, a, d]
                             xj[d] += Vm[c, k] * B01[k, b, a, d]
                             xk[d] += D[c, k] * B00[k, b, a, d]
-                    det = (xi[0] * (xj[1] * xk[2] - xj[2] * xk[1]) + xi[1] * (xj[2] * xk[0] - xj[0] * xk[2])
-                           + xi[2] * (xj[0] * xk[1] - xj[1] * xk[0]))
+                    det = det_components(xi[0], xi[1], xi[2], xj[0], xj[1], xj[2], xk[0], xk[1], xk[2])
                     total += w[a] * w[b] * w[c] * det
         out[e] = total
 

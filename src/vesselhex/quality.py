@@ -33,6 +33,20 @@ def _scaled(a, b, c) -> np.ndarray:
     return np.divide(det, den, out=np.zeros_like(det), where=den > 0)
 
 
+@njit(cache=True)
+def det_components(a0, a1, a2, b0, b1, b2, c0, c1, c2):  # pragma: no cover (compiled)
+    """det [a b c] of three 3-vectors given by their components (compiled kernels)."""
+    return a0 * (b1 * c2 - b2 * c1) + a1 * (b2 * c0 - b0 * c2) + a2 * (b0 * c1 - b1 * c0)
+
+
+@njit(cache=True)
+def _det_scaled(a0, a1, a2, b0, b1, b2, c0, c1, c2):  # pragma: no cover (compiled)
+    """(det [a b c], det / (|a||b||c|), 0 where a vector vanishes): _scaled in compiled kernels."""
+    det = det_components(a0, a1, a2, b0, b1, b2, c0, c1, c2)
+    den = np.sqrt((a0 * a0 + a1 * a1 + a2 * a2) * (b0 * b0 + b1 * b1 + b2 * b2) * (c0 * c0 + c1 * c1 + c2 * c2))
+    return det, (det / den if den > 0 else 0.0)
+
+
 @njit(parallel=True, cache=True, fastmath=False)
 def _linear_kernel(points, hex8, frames, out):  # pragma: no cover (compiled)
     """scaled_jacobian_linear, one element per iteration: the 8 corner frames and the centre's."""
@@ -43,10 +57,10 @@ def _linear_kernel(points, hex8, frames, out):  # pragma: no cover (compiled)
             for d in range(3):
                 P[c, d] = points[q, d]
         best = np.inf
+        a = np.empty(3)
+        b = np.empty(3)
+        g = np.empty(3)
         for c in range(9):
-            a = np.empty(3)
-            b = np.empty(3)
-            g = np.empty(3)
             for d in range(3):
                 if c < 8:
                     a[d] = P[frames[c, 0], d] - P[c, d]
@@ -56,12 +70,7 @@ def _linear_kernel(points, hex8, frames, out):  # pragma: no cover (compiled)
                     a[d] = (P[1, d] - P[0, d]) + (P[2, d] - P[3, d]) + (P[5, d] - P[4, d]) + (P[6, d] - P[7, d])
                     b[d] = (P[3, d] - P[0, d]) + (P[2, d] - P[1, d]) + (P[7, d] - P[4, d]) + (P[6, d] - P[5, d])
                     g[d] = (P[4, d] - P[0, d]) + (P[5, d] - P[1, d]) + (P[6, d] - P[2, d]) + (P[7, d] - P[3, d])
-            det = (a[0] * (b[1] * g[2] - b[2] * g[1]) + a[1] * (b[2] * g[0] - b[0] * g[2])
-                   + a[2] * (b[0] * g[1] - b[1] * g[0]))
-            den = np.sqrt((a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) * (b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
-                          * (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]))
-            s = det / den if den > 0 else 0.0
-            best = min(best, s)
+            best = min(best, _det_scaled(a[0], a[1], a[2], b[0], b[1], b[2], g[0], g[1], g[2])[1])
         out[e] = best
 
 
@@ -180,11 +189,7 @@ def _nodes_kernel(points, cells, D, sj, dmin, dmax):  # pragma: no cover (compil
                         c0 += w * X[m, j, i, 0]
                         c1 += w * X[m, j, i, 1]
                         c2 += w * X[m, j, i, 2]
-                    det = (a0 * (b1 * c2 - b2 * c1) + a1 * (b2 * c0 - b0 * c2)
-                           + a2 * (b0 * c1 - b1 * c0))
-                    den = np.sqrt((a0 * a0 + a1 * a1 + a2 * a2) * (b0 * b0 + b1 * b1 + b2 * b2)
-                                  * (c0 * c0 + c1 * c1 + c2 * c2))
-                    s = det / den if den > 0 else 0.0
+                    det, s = _det_scaled(a0, a1, a2, b0, b1, b2, c0, c1, c2)
                     smin = min(smin, s)
                     mn = min(mn, det)
                     mx = max(mx, det)
