@@ -40,8 +40,9 @@ def main() -> None:
     ap.add_argument("--closed", action="store_true", help="keep the rounded ends closed (no rims)")
     ap.add_argument("--only", default=None)
     a = ap.parse_args()
-    from vesselhex.synth.dissection import write_stl
     from vesselhex.surface_pipeline import mesh_surface_file
+    from vesselhex.synth.dissection import write_stl
+    from vesselhex.synth.surfaces import tube_surface
 
     print(f"surface path on synthetic vessels, p={a.order} n_el={a.n_el}, ends {'closed' if a.closed else 'cut open'}")
     print(f"{'case':9s} {'tri':>7s} {'ends':>5s} {'junc':>5s} {'blocks':>6s} {'SJ min':>7s} {'bad':>4s} "
@@ -51,8 +52,6 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
             sk = CASES[name]()
-            from vesselhex.synth.surfaces import tube_surface
-
             V, F = tube_surface(sk, cut=None if a.closed else 1.0)
             path = Path(tmp) / f"{name}.stl"
             write_stl(path, V, F)
