@@ -17,7 +17,7 @@ import pytest
 from conftest import data_path
 from meshfactory import tube
 from vesselhex import cli
-from vesselhex.fidelity import local_radius, wall_fidelity, wall_triangles
+from vesselhex.fidelity import local_radius, sample_surface, wall_fidelity, wall_triangles
 from vesselhex.io.msh import write_msh
 from vesselhex.skeleton.readers import read_skeleton, write_skeleton_json
 from vesselhex.surface import prepare_surface
@@ -150,13 +150,7 @@ def test_wall_fidelity(tmpdir_str, name, request):
     x = mesh.points[wn]
     d = np.sqrt(igl.point_mesh_squared_distance(x, Vw, Fw)[0]) / local_radius(sk, x)
     # input wall sampled (area-weighted, random barycentric points) -> distance to the mesh wall
-    rng = np.random.default_rng(0)
-    A = 0.5 * np.linalg.norm(np.cross(Vw[Fw[:, 1]] - Vw[Fw[:, 0]], Vw[Fw[:, 2]] - Vw[Fw[:, 0]]), axis=1)
-    f = rng.choice(len(Fw), size=20000, p=A / A.sum())
-    u, v = rng.random((2, f.size))
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    s = Vw[Fw[f, 0]] + u[:, None] * (Vw[Fw[f, 1]] - Vw[Fw[f, 0]]) + v[:, None] * (Vw[Fw[f, 2]] - Vw[Fw[f, 0]])
+    s, _ = sample_surface(Vw, Fw, 20000, seed=0)
     back = np.sqrt(igl.point_mesh_squared_distance(s, mesh.points, wall_triangles(mesh))[0]) / local_radius(sk, s)
     print(f"{name}: wall nodes -> input wall max {d.max():.3g} x r; input wall -> mesh wall max {back.max():.3g}, "
           f"99.9% {np.quantile(back, 0.999):.3g}, median {np.median(back):.3g} x r")
