@@ -200,3 +200,33 @@ def test_projection_into_a_plane_nearly_parallel_to_the_wall_converges():
     # on the cut circle (radius sqrt(1 - 0.995^2) = 0.0999 on the sphere, a little less on its facets)
     rho = np.linalg.norm(pr.points[:, :2], axis=1)
     assert np.all((rho > 0.095) & (rho <= np.sqrt(1 - 0.995**2) + 1e-12))
+
+
+@pytest.mark.parametrize("name", ["abdominal-aorta-open.stl", "abdominal-aorta-capped.stl"])
+def test_projection_in_cap_plane_from_beyond_a_rim_vertex_converges(name):
+    """Points in a cap's plane around its rim's vertices (a rim node's start from the
+    transfinite map near a bend of the rim): for those beyond the rim the closest wall point is a rim vertex or edge,
+    where the wall face's plane is not the surface. The step to where that face's plane meets the
+    cap plane stood still there 0.017 r off the wall (abdominal aorta capped, p=2 n_el=4);
+    the projection must land on the wall, in the plane, at the rim."""
+    ps = prepare_surface(data_path("surfaces", name))
+    s = SignedDistanceSurface.from_prepared(ps)
+    for cap in ps.caps:
+        A = ps.V[cap.loop]
+        u = np.cross(cap.normal, [1.0, 0, 0])
+        u /= np.linalg.norm(u)
+        v = np.cross(cap.normal, u)
+        for eps in (0.005, 0.02):
+            th = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+            x = (A[:, None] + eps * cap.radius * (np.cos(th)[:, None] * u + np.sin(th)[:, None] * v)).reshape(-1, 3)
+            p = s.project(x, scale=np.full(len(x), cap.radius), plane_normal=np.tile(cap.normal, (len(x), 1)))
+            assert p.converged.all(), (name, eps, int((~p.converged).sum()), float(p.residual.max() / cap.radius))
+            assert np.abs((p.points - cap.centre) @ cap.normal).max() < 1e-9 * cap.radius
+            B = np.roll(A, -1, axis=0)
+            AB = B - A
+            t = np.clip(np.einsum("pkj,kj->pk", p.points[:, None] - A, AB) / np.einsum("kj,kj->k", AB, AB), 0, 1)
+            dseg = np.linalg.norm(p.points[:, None] - (A + t[..., None] * AB), axis=2).min(1)
+            # where the wall dips across the cap plane beside the rim, on the wall there
+            assert dseg.max() < 0.01 * cap.radius
+            d2, _, _ = igl.point_mesh_squared_distance(p.points, ps.V, ps.F[ps.wall_faces])
+            assert np.sqrt(d2).max() < 1e-8 * cap.radius

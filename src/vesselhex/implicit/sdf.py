@@ -234,7 +234,12 @@ class SignedDistanceSurface:
             l1 = (r1 - g * r2) / np.where(det > 1e-6, det, 1.0)
             l2 = (r2 - g * r1) / np.where(det > 1e-6, det, 1.0)
             z = ya - l1[:, None] * nf - l2[:, None] * Na
-            use = (det > 1e-6) & (np.linalg.norm(z - ya, axis=1) <= 0.5 * sc[active])
+            # only where the closest point is inside its face (y - c along the face normal): at an
+            # edge or a corner (a cap's rim) the face's plane is not the surface, and the step
+            # can stand still off it
+            dist = np.linalg.norm(ya - c, axis=1)
+            interior = np.abs(r1) >= 0.999 * dist
+            use = (det > 1e-6) & interior & (np.linalg.norm(z - ya, axis=1) <= 0.5 * sc[active])
             ynew[use] = z[use]
             res[active] = np.linalg.norm(ynew - c, axis=1)
             step = np.linalg.norm(ynew - ya, axis=1)
