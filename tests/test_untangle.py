@@ -245,3 +245,66 @@ def test_one_blas_thread_sets_and_restores_openblas_threads():
     with one_blas_thread():
         assert blas() == [1] * len(before)
     assert blas() == before
+
+
+class _Pinning:
+    """A 'surface' made of the given points only: projection takes a point to the nearest of them.
+    Wall nodes sliding on it come back where they were, so the folds it holds cannot be repaired
+    on it: what the edge of a sheet finer than the elements does to a real wall."""
+
+    def __init__(self, points):
+        from scipy.spatial import cKDTree
+
+        self.points = np.asarray(points, dtype=float)
+        self.tree = cKDTree(self.points)
+
+    def project(self, x, scale=None, **_):
+        from vesselhex.implicit.base import Projection
+
+        d, i = self.tree.query(np.asarray(x, dtype=float).reshape(-1, 3))
+        return Projection(points=self.points[i], converged=np.ones(len(i), dtype=bool), residual=np.zeros(len(i)))
+
+    def gradient(self, x):
+        x = np.asarray(x, dtype=float).reshape(-1, 3)
+        g = np.zeros_like(x)
+        g[:, :2] = x[:, :2]
+        return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+
+
+def test_release_frees_the_wall_nodes_of_folds_the_surface_holds(gmsh_api, tmp_path):
+    """untangle's last resort: the wall nodes of the elements still folded leave the surface, by at
+    most RELEASE_STEP element sizes per pass; caps, rims and every other wall node stay."""
+    from vesselhex.mesh.untangle import RELEASE_STEP
+
+    p = 2
+    _, m, wall, caps = cylinder_mesh(p, 2)
+    F = m.bfaces[m.bface_tag == 1].reshape(-1, p + 1, p + 1)
+    f = int(np.argmin(np.abs(m.points[F[:, 0, 0], 2] - 3.0)))
+    edge = F[f, 0, :] if abs(m.points[F[f, 0, p], 2] - m.points[F[f, 0, 0], 2]) > 1e-3 else F[f, :, 0]
+    a, b = m.points[edge[0]], m.points[edge[-1]]
+    m.points[edge[1]] = a + 0.1 * (b - a)  # the edge's curve runs backwards near a (see above)
+    pin = _Pinning(m.points[wall])
+    X0 = m.points.copy()
+    with np.errstate(divide="ignore", invalid="ignore"):  # slid nodes can land on a neighbour's point
+        slid = untangle(m, surface=pin)
+    assert slid["after"] >= 1  # sliding on a surface that holds the fold: nothing to gain
+    m.points[:] = X0
+    size = float(np.linalg.norm(b - a))
+    seed = curved_validity(m) <= 0
+    folded_nodes = np.unique(m.cells[seed])
+    for k in range(6):
+        before = m.points.copy()
+        rep = untangle(m, surface=pin, seed=seed, release=True)
+        step = np.linalg.norm(m.points - before, axis=1)
+        moved_wall = np.setdiff1d(wall[step[wall] > 0], caps)
+        assert np.all(np.isin(moved_wall, folded_nodes))  # only the folded cells' wall nodes
+        assert step[moved_wall].max() <= RELEASE_STEP * np.sqrt(3) * size * 1.01
+        seed = curved_validity(m) <= 0
+        if rep["after"] == 0:
+            break
+    assert rep["after"] == 0, (k, rep)
+    q = gmsh_min_det_jac(gmsh_api, m, tmp_path / "released.msh")
+    assert np.all(q > 0), q.min()
+    assert np.array_equal(m.points[caps], X0[caps])
+    off = np.linalg.norm(m.points[wall] - X0[wall], axis=1) > 0
+    assert 1 <= off.sum() <= folded_nodes.size

@@ -202,6 +202,8 @@ def describe(fid: dict) -> str:
         line += f"; volume {fid['volume_ratio']:.4f} x the surface's"
     if s["n_over"]:
         line += f"; {s['n_over']} of {s['n']:,d} samples > {fid['tol']:g} r"
+    if fid.get("nodes_to_surface_max", 0.0) > 1e-6:  # wall nodes released by the untangling
+        line += f"; wall nodes up to {fid['nodes_to_surface_max']:.3f} r off the surface"
     return line
 
 

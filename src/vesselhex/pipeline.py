@@ -27,6 +27,7 @@ from vesselhex.skeleton.graph import Skeleton
 MAX_ORDER = 9  # gmsh's Lagrange hexahedra stop at order 9
 SURFACE_SUFFIXES = (".stl", ".obj", ".ply", ".vtp", ".vtk")
 UNTANGLE_SECONDS = 60.0  # time bound of the local untangling (large meshes, many folds)
+RELEASE_SECONDS = 30.0  # ... and of its last resort, wall nodes of elements still folded off the surface
 PROXY_N_EL = 2  # block variants are ranked on a linear mesh with this many elements per block edge
 FULL_TRIES = 2  # ... and at most this many are meshed at the requested order and resolution,
 # the second only when the first folds, is small and the proxy ranking is not decisive (a first
@@ -285,6 +286,10 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
             else:
                 nodes, old = untangled["undo"]
                 mesh.points[nodes] = old
+            if (bad or unc) and surface is not None:
+                released = _release(mesh, surface, sj2, cid, untangled, bad, unc, qmin)
+                if released is not None:
+                    bad, unc, qmin, untangled["released"] = released
         untangled = {key: v for key, v in untangled.items() if key not in ("cells", "undo")}
         untangled["stage_seconds"] = time.perf_counter() - t0
     if bad or unc:
@@ -295,6 +300,65 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
                       f"structure(s), {len(tried)} meshed at full resolution, and untangling", stacklevel=2)
     return blocks, mesh, {"variant": k, "tried": tried, "untangled": untangled, "uncertified": int(unc),
                           "proxy": [(int(b), -float(q), int(v)) for b, q, v in top]}
+
+
+def _release(mesh, surface, sj, cid, untangled, bad, unc, qmin):
+    """Last resort after untangling: the wall nodes of the elements still folded or not proven
+    valid move off the surface (untangle's `release`: at most RELEASE_STEP element sizes per
+    pass), pass after pass while that leaves fewer such elements, up to RELEASE_SECONDS. When
+    it helped, returns (folded, unproven, min scaled Jacobian, {"nodes": wall nodes off the
+    surface, "cells": elements holding them, "max_offset": their largest distance from it, in
+    lengths, "relative": ... over the median element size there, "passes", "seconds"}); else
+    everything is undone and it returns None."""
+    from vesselhex.mesh.untangle import RELEASE_STEP, curved_validity, sampled_validity, untangle
+
+    t0 = time.perf_counter()
+    before = mesh.points.copy()
+    state = (bad, unc, qmin)
+    seed = ~(sj > 0)
+    if mesh.order > 1:
+        seed[cid[curved_validity(mesh, cells=cid) <= 0]] = True
+    passes = 0
+    while seed.any() and time.perf_counter() - t0 < RELEASE_SECONDS:
+        rep = untangle(mesh, time_limit=RELEASE_SECONDS - (time.perf_counter() - t0), surface=surface,
+                       seed=seed, release=True)
+        c2 = rep["cells"]
+        sj2 = sj.copy()
+        sj2[c2], _ = sampled_validity(mesh, c2)
+        b2 = curved_validity(mesh, cells=c2) <= 0
+        unc2 = int(np.count_nonzero(b2))
+        bad2, q2 = _folds(sj2)
+        if (bad2, unc2, -q2) >= (state[0], state[1], -state[2]):
+            nodes, old = rep["undo"]
+            mesh.points[nodes] = old
+            break
+        passes += 1
+        state, sj = (bad2, unc2, q2), sj2
+        seed = ~(sj > 0)
+        seed[c2[b2]] = True
+    if passes == 0:
+        return None
+    wall = np.zeros(mesh.n_points, dtype=bool)
+    wall[mesh.bfaces[mesh.bface_tag == 1].ravel()] = True
+    moved = np.flatnonzero(wall & np.any(mesh.points != before, axis=1))
+    off = np.zeros(0)
+    if moved.size:  # the sliding ones are back on the surface: count those that left it
+        pr = surface.project(mesh.points[moved])
+        off = np.linalg.norm(mesh.points[moved] - np.asarray(pr.points), axis=1)
+        size = np.linalg.norm(mesh.points[mesh.cells[:, 1]] - mesh.points[mesh.cells[:, 0]], axis=1) * mesh.order
+        keep = off > 1e-6 * float(np.median(size))
+        moved, off = moved[keep], off[keep]
+    owners = np.flatnonzero(np.isin(mesh.cells, moved).any(axis=1)) if moved.size else np.zeros(0, dtype=np.int64)
+    edge = (float(np.median(np.linalg.norm(mesh.points[mesh.cells[owners, 1]] - mesh.points[mesh.cells[owners, 0]],
+                                           axis=1))) * mesh.order if owners.size else 1.0)
+    mx = float(off.max()) if off.size else 0.0
+    import warnings
+
+    warnings.warn(f"{moved.size} wall node(s) of {owners.size} element(s) left the surface to untangle them, "
+                  f"by up to {mx:.3g} ({mx / edge:.2g} of their element size; {passes} pass(es) of at most "
+                  f"{RELEASE_STEP} each)", stacklevel=3)
+    return (*state, {"nodes": int(moved.size), "cells": int(owners.size), "max_offset": mx, "relative": mx / edge,
+                     "passes": passes, "seconds": time.perf_counter() - t0})
 
 
 def _mesh_implicit(skeleton, surface, order, n_el, block_options, progress, timer, caps=None,

@@ -21,6 +21,8 @@ from threadpoolctl import threadpool_limits
 
 from vesselhex.mesh.hexmesh import HexMesh
 
+RELEASE_RING = 0  # ... those of the folded cells grown by this many layers
+RELEASE_STEP = 0.3  # released wall nodes (untangle's last resort) move at most this x the element size
 _NB = np.array([[1, 3, 4], [0, 2, 5], [3, 1, 6], [2, 0, 7], [5, 7, 0], [4, 6, 1], [7, 5, 2], [6, 4, 3]])
 _SIGN = np.array([1, -1, 1, -1, -1, 1, -1, 1], dtype=float)
 
@@ -82,7 +84,7 @@ def one_blas_thread():
 
 
 def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
-             surface=None, seed: np.ndarray | None = None) -> dict:
+             surface=None, seed: np.ndarray | None = None, release: bool = False) -> dict:
     """Untangle the folded elements of `mesh` in place (mesh.points): linear meshes through
     the corner form (untangle_linear: first with the wall fixed, then, where folds remain and a
     surface is given, with wall nodes sliding along it), curved ones through their true Jacobian
@@ -96,13 +98,17 @@ def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: fl
     Returns the report of the stage applied ("before" / "after": folded or uncertified
     elements, all of which are in the seed) with "cells": (k,) the sub-mesh's elements (the only
     ones whose geometry can have changed), "undo": (node ids, their positions before) and
-    "seconds"."""
+    "seconds".
+
+    release: the last resort where folds survive all that (a wall face straddling a feature
+    finer than its elements, such as a thin sheet's edge): the wall nodes of the seed's elements
+    (not of caps or their rims) move freely, off the surface, in one curved stage."""
     with one_blas_thread():
-        return _untangle(mesh, layers, max_iter, time_limit, surface, seed)
+        return _untangle(mesh, layers, max_iter, time_limit, surface, seed, release)
 
 
 def _untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
-              surface=None, seed: np.ndarray | None = None) -> dict:
+              surface=None, seed: np.ndarray | None = None, release: bool = False) -> dict:
     """untangle without the BLAS thread setting."""
     t0 = time.perf_counter()
     left = lambda: max(0.0, time_limit - (time.perf_counter() - t0))  # noqa: E731
@@ -117,7 +123,10 @@ def _untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: f
     cid = np.flatnonzero(_element_neighbourhood(mesh.cells, seed, layers + 2, mesh.n_points, p))
     sub, used, pinned = _submesh(mesh, cid)
     undo = (used, sub.points.copy())
-    if p == 1:
+    if release:
+        rep = untangle_curved(sub, layers, max_iter, time_limit=left(), pinned=pinned, surface=surface,
+                              release=True)
+    elif p == 1:
         rep = untangle_linear(sub, layers, max_iter, time_limit=0.5 * left(), pinned=pinned)
         if rep["after"] and surface is not None:
             slid = untangle_linear(sub, layers, max_iter, surface=surface, time_limit=0.5 * left(), pinned=pinned)
@@ -584,7 +593,7 @@ def curved_validity(mesh: HexMesh, candidates: float = 0.3, depth: int = 3,
 
 def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
                     depth: int = 3, check_every: int = 25, pinned: np.ndarray | None = None,
-                    surface=None, step: float = 0.15) -> dict:
+                    surface=None, step: float = 0.15, release: bool = False) -> dict:
     """Untangle the folded curved (p >= 2) elements of `mesh` in place (mesh.points).
 
     Folded cells (Bezier lower bound of det J <= 0, see curved_validity) are grown by `layers`
@@ -599,7 +608,8 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
     region's wall nodes (not those of caps or their rims) slide too: in their tangent plane, at
     most `step` x the element size per stage, projected back onto the surface after each stage
     (a fold at a wall face's corner or edge comes from the wall face itself: the interior nodes
-    alone cannot repair it). The final
+    alone cannot repair it). With `release`, the wall nodes of the folded cells move freely
+    instead (off the surface; see untangle). The final
     certification of the region is inside time_limit (it costs at most what one check of the
     region does)."""
     t0 = time.perf_counter()
@@ -624,6 +634,11 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
     fixed[mesh.cells[~region].ravel()] = True
     if pinned is not None:
         fixed |= pinned
+    freed = np.zeros(N, dtype=bool)
+    if release:
+        freed[mesh.cells[_element_neighbourhood(mesh.cells, bad, RELEASE_RING, N)].ravel()] = True
+        freed &= wall & ~fixed
+        wall[freed] = False  # free like interior nodes, within RELEASE_STEP of where they were
     used = np.unique(C)
     loc = np.full(N, -1, dtype=np.int64)
     loc[used] = np.arange(used.size)
@@ -659,6 +674,9 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
             break
         delta = delta_f * typical
         u = _Sliding(Y, fi, fw, surface, scale, origin, step)
+        for i in np.flatnonzero(freed[used[fi]]):
+            for c in range(3):
+                u.bounds[3 * i + c] = (X0[fi[i], c] - RELEASE_STEP, X0[fi[i], c] + RELEASE_STEP)
 
         def f(z):
             u.put(z)
