@@ -111,6 +111,23 @@ def test_surface_meshes_valid_in_gmsh(gmsh_api, tmpdir_str, tmp_path, name, p, r
     assert abs(vol / v_ref - 1) <= 0.03, f"{name} p={p}: mesh volume / capped surface volume {vol / v_ref:.4f}"
 
 
+def test_capped_surface_meshes_at_finer_resolution(gmsh_api, tmp_path):
+    """The capped abdominal aorta at p=2 n_el=4: more rim nodes, some starting beyond a bend of a
+    rim, where projecting into the cap plane used to stall ('did not converge'). Valid in gmsh,
+    every wall node on the input surface, every rim node in its cap's plane."""
+    name = "abdominal-aorta-capped"
+    r = mesh_surface_file(surface_file(name), order=2, n_el=4)
+    out = tmp_path / "capped_p2n4.msh"
+    write_msh(out, r.mesh)
+    q, _ = gmsh_quality_and_volume(gmsh_api, out, 2)
+    assert np.all(q > 0), q.min()
+    assert r.report["fidelity"]["nodes_to_surface_max"] <= 1e-6
+    m = r.mesh
+    for k, (c, n) in enumerate(zip(r.blocks.cap_centre, r.blocks.cap_normal)):
+        nodes = np.unique(m.bfaces[m.bface_tag == 2 + k])
+        assert nodes.size and np.abs((m.points[nodes] - c) @ n).max() <= 1e-9 * r.blocks.cap_radius[k]
+
+
 # ------------------------------------------------------------------------------ terminals / topology
 @pytest.mark.parametrize("name", SURFACES)
 def test_terminals_and_junctions(tmpdir_str, name):
