@@ -287,7 +287,7 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
                 nodes, old = untangled["undo"]
                 mesh.points[nodes] = old
             if (bad or unc) and surface is not None:
-                released = _release(mesh, surface, sj2, cid, untangled, bad, unc, qmin)
+                released = _release(mesh, surface, sj2, cid, bad, unc, qmin)
                 if released is not None:
                     bad, unc, qmin, untangled["released"] = released
         untangled = {key: v for key, v in untangled.items() if key not in ("cells", "undo")}
@@ -302,7 +302,7 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
                           "proxy": [(int(b), -float(q), int(v)) for b, q, v in top]}
 
 
-def _release(mesh, surface, sj, cid, untangled, bad, unc, qmin):
+def _release(mesh, surface, sj, cid, bad, unc, qmin):
     """Last resort after untangling: the wall nodes of the elements still folded or not proven
     valid move off the surface (untangle's `release`: at most RELEASE_STEP element sizes per
     pass), pass after pass while that leaves fewer such elements, up to RELEASE_SECONDS. When
@@ -313,8 +313,8 @@ def _release(mesh, surface, sj, cid, untangled, bad, unc, qmin):
     from vesselhex.mesh.untangle import RELEASE_STEP, curved_validity, sampled_validity, untangle
 
     t0 = time.perf_counter()
-    before = mesh.points.copy()
     state = (bad, unc, qmin)
+    undos, touched = [], []  # of the passes kept: (nodes, their positions before), sub-mesh cells
     seed = ~(sj > 0)
     if mesh.order > 1:
         seed[cid[curved_validity(mesh, cells=cid) <= 0]] = True
@@ -333,14 +333,19 @@ def _release(mesh, surface, sj, cid, untangled, bad, unc, qmin):
             mesh.points[nodes] = old
             break
         passes += 1
+        undos.append(rep["undo"])
+        touched.append(c2)
         state, sj = (bad2, unc2, q2), sj2
         seed = ~(sj > 0)
         seed[c2[b2]] = True
     if passes == 0:
         return None
+    # where each node was before the first pass that could move it (its earliest undo entry)
+    nodes, first = np.unique(np.concatenate([u[0] for u in undos]), return_index=True)
+    start = np.concatenate([u[1] for u in undos])[first]
     wall = np.zeros(mesh.n_points, dtype=bool)
     wall[mesh.bfaces[mesh.bface_tag == 1].ravel()] = True
-    moved = np.flatnonzero(wall & np.any(mesh.points != before, axis=1))
+    moved = nodes[wall[nodes] & np.any(mesh.points[nodes] != start, axis=1)]
     off = np.zeros(0)
     if moved.size:  # the sliding ones are back on the surface: count those that left it
         pr = surface.project(mesh.points[moved])
@@ -348,7 +353,8 @@ def _release(mesh, surface, sj, cid, untangled, bad, unc, qmin):
         size = np.linalg.norm(mesh.points[mesh.cells[:, 1]] - mesh.points[mesh.cells[:, 0]], axis=1) * mesh.order
         keep = off > 1e-6 * float(np.median(size))
         moved, off = moved[keep], off[keep]
-    owners = np.flatnonzero(np.isin(mesh.cells, moved).any(axis=1)) if moved.size else np.zeros(0, dtype=np.int64)
+    touched = np.unique(np.concatenate(touched))  # nodes outside the sub-meshes never move
+    owners = touched[np.isin(mesh.cells[touched], moved).any(axis=1)] if moved.size else np.zeros(0, dtype=np.int64)
     edge = (float(np.median(np.linalg.norm(mesh.points[mesh.cells[owners, 1]] - mesh.points[mesh.cells[owners, 0]],
                                            axis=1))) * mesh.order if owners.size else 1.0)
     mx = float(off.max()) if off.size else 0.0

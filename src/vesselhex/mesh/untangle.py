@@ -21,7 +21,6 @@ from threadpoolctl import threadpool_limits
 
 from vesselhex.mesh.hexmesh import HexMesh
 
-RELEASE_RING = 0  # ... those of the folded cells grown by this many layers
 RELEASE_STEP = 0.3  # released wall nodes (untangle's last resort) move at most this x the element size
 _NB = np.array([[1, 3, 4], [0, 2, 5], [3, 1, 6], [2, 0, 7], [5, 7, 0], [4, 6, 1], [7, 5, 2], [6, 4, 3]])
 _SIGN = np.array([1, -1, 1, -1, -1, 1, -1, 1], dtype=float)
@@ -636,7 +635,7 @@ def untangle_curved(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_li
         fixed |= pinned
     freed = np.zeros(N, dtype=bool)
     if release:
-        freed[mesh.cells[_element_neighbourhood(mesh.cells, bad, RELEASE_RING, N)].ravel()] = True
+        freed[mesh.cells[bad].ravel()] = True
         freed &= wall & ~fixed
         wall[freed] = False  # free like interior nodes, within RELEASE_STEP of where they were
     used = np.unique(C)
