@@ -71,3 +71,32 @@ def test_synthetic_surface_meshes_valid_and_faithful(name, tmp_path, gmsh_api):
     d = np.sqrt(igl.point_mesh_squared_distance(V, r.mesh.points, wall_triangles(r.mesh))[0])
     assert (d / local_radius(r.skeleton, V)).max() <= 0.1
     assert r.report["fidelity"]["surface_to_wall"]["n_over"] == 0
+
+
+@pytest.mark.parametrize("case", [(90.0, 0.0, 0.5, 1.0), (70.0, 10.0, 0.4, 0.9)], ids=["t90", "y70_10"])
+def test_side_branch_junction_where_its_axis_meets_the_parent(case):
+    """A side branch on a through-going parent: the extracted junction lies where the side
+    branch's axis meets the parent's (the skeleton's own junction point) within 0.15 parent
+    radii (measured: at most 0.045 on t90, 0.092 on y70_10), whatever 1e-6 relative noise on the vertices does to the decimated copy that is
+    contracted (8,000 triangles here; before the junction was placed by the side branch's axis,
+    errors of 0.18-0.37 r at these 4 seeds). Junctions found as deep points of the lumen slide
+    along the parent: on a tube every point of its axis is equally deep."""
+    from vesselhex.skeleton.extract import extract_skeleton
+    from vesselhex.surface import prepare_surface
+
+    a1, a2, r1, r2 = case
+    sk = S.bifurcation(a1, a2, 1.0, r1, r2)
+    true = sk.points[sk.degree() == 3][0]
+    V, F = tube_surface(sk, cut=1.0)
+    errs = []
+    for seed in range(4):
+        Vj = V + np.random.default_rng(seed).normal(scale=1e-6 * np.ptp(V), size=V.shape)
+        ps = prepare_surface((Vj, F))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            s = extract_skeleton(ps.V, ps.F, caps=ps.caps, max_triangles=8000)
+        J = s.points[s.degree() == 3]
+        assert len(J) == 1
+        errs.append(float(np.linalg.norm(J[0] - true)) / 1.0)  # parent radius 1
+    print(f"junction error / parent radius: {np.round(errs, 3).tolist()}")
+    assert max(errs) <= 0.15, f"junction {max(errs):.3g} parent radii from where the axes meet"

@@ -390,6 +390,112 @@ def _centre_junctions(P: np.ndarray, rho: np.ndarray, V: np.ndarray, F: np.ndarr
     return best
 
 
+def _arc(Q: np.ndarray) -> np.ndarray:
+    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(Q, axis=0), axis=1))]
+
+
+def _at(Q: np.ndarray, s: np.ndarray, t: float) -> np.ndarray:
+    return np.array([np.interp(t, s, Q[:, d]) for d in range(3)])
+
+
+SIDE_RATIO = 0.6      # a side branch is at most this x its parent's radius (branch medians)
+SIDE_PARENT_ANGLE = 120.0  # deg, smallest angle between the two halves of the parent
+PLACE_PASSES = 2  # the second starts from straight stubs (one junction was 9 mm off: 5.0 -> 0.6 mm)
+
+
+def _line(Q: np.ndarray, s: np.ndarray, lo: float, hi: float):
+    """(centre, unit direction) of the least-squares line through the points of Q with arc
+    length in [lo, hi], or None where fewer than three."""
+    sel = (s >= lo) & (s <= hi)
+    if sel.sum() < 3:
+        return None
+    c = Q[sel].mean(axis=0)
+    return c, np.linalg.svd(Q[sel] - c, full_matrices=False)[2][0]
+
+
+def _place_junctions(dense: list[np.ndarray], branches: list[list[int]], adj: list[set],
+                     rad: np.ndarray, pos: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """Side-branch junctions moved along their parent to where the side branch's axis meets it.
+
+    On a tube every point of the axis is as deep as any other, so a junction found as a deep
+    point of the lumen is free to slide along its parent, and where the cluster centroid of the
+    contracted surface started decides where it ends. On a decimated copy of a large surface that
+    start is chaotic: 1e-5 mm of noise on a synthetic aortic arch (152k triangles) moved a
+    supra-aortic junction by 9 mm along a 12 mm aorta. The side branch's own axis does not
+    depend on it.
+
+    A junction qualifies when its thinnest branch (median radius r_k) is at most SIDE_RATIO x
+    the other two, which meet at more than SIDE_PARENT_ANGLE (the parent). A line is fitted to
+    the side branch's points at arc length [a, a + 2 r_k] from the junction, a = r_j + r_k (past
+    the shared lumen); the junction moves to the point of the parent's centreline within r_j of
+    it nearest to that line. The parent's two halves are re-cut there (their points are kept),
+    and the side branch's part inside a becomes a straight chord from the new junction (inside
+    the shared lumen its centred points turn onto the parent's axis).
+
+    dense: per-branch (k_i, 3) polylines from `branches[i][0]` to `branches[i][-1]`;
+    rad: (n,) wall distance of the skeleton nodes; pos: (n, 3) node positions.
+    Returns the new dense polylines and positions.
+    """
+    dense = [d.copy() for d in dense]
+    pos = pos.copy()
+    r_branch = np.array([float(np.median(rad[path])) for path in branches])
+    ends: dict[int, list] = {}
+    for k, p in enumerate(branches):
+        if p[0] != p[-1]:
+            ends.setdefault(p[0], []).append((k, 0))
+            ends.setdefault(p[-1], []).append((k, 1))
+    for j in sorted(ends):
+        inc = sorted(ends[j], key=lambda ke: (ke[1], ke[0]))
+        if len(adj[j]) != 3 or len(inc) != 3:
+            continue
+        X = pos[j].copy()
+        rj = float(rad[j])
+        order = np.argsort(r_branch[[k for k, _ in inc]], kind="stable")
+        side, par = inc[order[0]], [inc[order[1]], inc[order[2]]]
+        if r_branch[side[0]] > SIDE_RATIO * r_branch[[k for k, _ in par]].min():
+            continue
+        Qs = [dense[k] if end == 0 else dense[k][::-1] for k, end in inc]
+        Q = {kk: q for kk, q in zip(inc, Qs)}
+        S = {kk: _arc(q) for kk, q in Q.items()}
+        # parent halves' directions from the junction, one branch radius out
+        u = [_at(Q[h], S[h], min(r_branch[h[0]], S[h][-1])) - X for h in par]
+        u = [v / (np.linalg.norm(v) + 1e-300) for v in u]
+        if u[0] @ u[1] > np.cos(np.radians(SIDE_PARENT_ANGLE)):
+            continue
+        rk = float(r_branch[side[0]])
+        a = rj + rk
+        Ls = float(S[side][-1])
+        other = branches[side[0]][-1] if side[1] == 0 else branches[side[0]][0]
+        limit = 0.5 * Ls if len(adj[other]) >= 3 else Ls - 0.5 * rk
+        fit = _line(Q[side], S[side], a, min(a + 2.0 * rk, limit))
+        if fit is None or min(a + 2.0 * rk, limit) - a < rk:
+            continue
+        c, e = fit
+        best = (np.linalg.norm((X - c) - ((X - c) @ e) * e), None, 0.0)
+        for h in par:
+            sel = (S[h] > 0) & (S[h] <= min(rj, 0.5 * S[h][-1]))
+            v = Q[h][sel] - c
+            d = np.linalg.norm(v - (v @ e)[:, None] * e, axis=1)
+            if d.size and d.min() < best[0]:
+                i = int(np.argmin(d))
+                best = (float(d[i]), h, float(S[h][sel][i]))
+        _, h, t = best
+        if h is not None:  # re-cut the parent at arc length t of half h
+            X = Q[h][S[h] == t][0]
+            g = [q for q in par if q != h][0]
+            Q[g] = np.concatenate([Q[h][S[h] <= t][::-1], Q[g][1:]])
+            Q[h] = Q[h][S[h] >= t]
+        # the side branch: a chord from X to its point at arc length a
+        qs, ss = Q[side], S[side]
+        A = _at(qs, ss, a)
+        n = max(2, int(np.ceil(np.linalg.norm(A - X) / (0.25 * rk))) + 1)
+        Q[side] = np.concatenate([X + np.linspace(0.0, 1.0, n)[:, None] * (A - X), qs[ss > a * (1 + 1e-9)]])
+        for (k, end), q in Q.items():
+            dense[k] = q if end == 0 else q[::-1]
+        pos[j] = X
+    return dense, pos
+
+
 def _resample(P: np.ndarray, R: np.ndarray, spacing: float) -> np.ndarray:
     """Interior points (q, 3) of the dense polyline P (k, 3) resampled at spacing x radius R (k,).
 
@@ -420,6 +526,7 @@ def extract_skeleton(
     max_triangles: int = 25_000,
     centre_iter: int = 8,
     contraction: dict | None = None,
+    place_junctions: bool = True,
     return_info: bool = False,
 ) -> Skeleton | tuple[Skeleton, dict]:
     """Curve skeleton with radii of a closed, outward-oriented vessel surface.
@@ -438,6 +545,8 @@ def extract_skeleton(
     max_triangles: surfaces with more triangles are contracted and clustered on a copy decimated to
       this many (igl.decimate, shortest-edge collapses); radii and checks use the full surface.
     contraction: keyword arguments for `contract`.
+    place_junctions: slide each side-branch junction along its parent to where the side
+      branch's axis meets it (`_place_junctions`).
 
     Returns a `Skeleton` (points (k, 3), radii (k,) = distance to the wall, edges (e, 2) forming a
     tree, junctions of degree 3, names {terminal index: "cap_<i>"} when caps are given);
@@ -563,6 +672,10 @@ def extract_skeleton(
         # on the contracted (coarse) copy: one search tree per step on <= max_triangles faces
         dense = _centre(dense, [float(np.median(rad[path])) for path in branches],
                         Vs, Fs, cap_faces_s, centre_iter)
+    if place_junctions:
+        for _ in range(PLACE_PASSES):
+            dense, pos = _place_junctions(dense, branches, adj, rad, pos)
+        pts[0] = pos[end_nodes]
     dense_r, _ = wall_distance(np.concatenate(dense), V0, F0, cap_faces)
     dense_r = np.split(dense_r, np.cumsum([len(d) for d in dense])[:-1])
     is_cap = set(cap_nodes)
