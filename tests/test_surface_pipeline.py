@@ -180,6 +180,30 @@ def test_wall_fidelity(tmpdir_str, name, request):
     assert back.max() <= 0.10, f"{name}: input wall {back.max():.3g} local radii from the mesh wall"
 
 
+@pytest.mark.parametrize("name", SURFACES)
+def test_fidelity_retry_only_where_the_input_is_missed(tmpdir_str, name):
+    """A mesh that misses the input by more than 0.1 r is made once more with four block layers
+    per junction half-tube, and that one is kept only if it is as valid, keeps its wall nodes on
+    the surface as well, and misses less by both counts (samples over 0.1 r, largest miss). On
+    the shared surfaces only the coronary misses; its four-layer mesh has fewer samples over
+    (11 against 14) but misses the lip by more (0.836 r against 0.829 r when this was written),
+    so the two-layer one stays."""
+    r, _ = run(name, 2, tmpdir_str)
+    fid = r.report["fidelity"]["surface_to_wall"]
+    rt = r.report.get("fidelity_retry")
+    if fid["n_over"] == 0 and rt is None:
+        return
+    assert rt is not None and "failed" not in rt, f"{name}: missed at {fid['n_over']} samples but not retried"
+    kept = rt["after"] if rt["kept"] else rt["before"]
+    assert kept["max"] == pytest.approx(fid["max"], rel=1e-12) and kept["samples_over"] == fid["n_over"]
+    b, a = rt["before"], rt["after"]
+    better = ((a["valid"] or not b["valid"]) and (b["wall_nodes_released"] or not a["wall_nodes_released"])
+              and a["samples_over"] <= b["samples_over"] and a["max"] < b["max"])
+    assert rt["kept"] == better
+    if name == "coronary-phantom":
+        assert not rt["kept"]
+
+
 # ------------------------------------------------------------------------------ units
 def test_metres_and_millimetres_give_the_same_mesh(tmpdir_str):
     r_m, _ = run("carotid-bifurcation-metres", 1, tmpdir_str)

@@ -100,3 +100,39 @@ def test_side_branch_junction_where_its_axis_meets_the_parent(case):
         errs.append(float(np.linalg.norm(J[0] - true)) / 1.0)  # parent radius 1
     print(f"junction error / parent radius: {np.round(errs, 3).tolist()}")
     assert max(errs) <= 0.15, f"junction {max(errs):.3g} parent radii from where the axes meet"
+
+
+def test_junctions_remeshed_with_four_layers_where_two_miss_the_input(tmp_path, gmsh_api):
+    """The aortic arch's supra-aortic openings (side branches of radius 4-6 on a 12 mm aorta):
+    with two block layers per junction half-tube the mesh wall cuts the flanks of the openings
+    (0.22 r, 151 of 20,000 samples over 0.1 r when this was written); the run sees it, meshes
+    again with four and keeps that mesh, which follows the input within 0.1 r. Checked against
+    the input itself (libigl distances) and gmsh's minDetJac, not only the run's own report."""
+    import igl
+
+    V, F = tube_surface(S.aortic_arch(), spacing=0.3, cut=1.0)
+    path = tmp_path / "arch.stl"
+    write_stl(path, V, F)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = mesh_surface_file(path, order=1, n_el=2)
+        plain = mesh_surface_file(path, order=1, n_el=2, retry=False)
+    rt = r.report["fidelity_retry"]
+    print(rt)
+    assert rt["kept"] and rt["before"]["samples_over"] > 0
+    assert rt["after"]["max"] < rt["before"]["max"]
+    # the plain run is the mesh the retry started from
+    assert plain.report["fidelity"]["surface_to_wall"]["max"] == pytest.approx(rt["before"]["max"], rel=1e-9)
+    assert "fidelity_retry" not in plain.report
+    assert r.blocks.n_blocks > plain.blocks.n_blocks  # four layers: 24 blocks per branch end instead of 12
+    q = gmsh_min_det_jac(gmsh_api, r.mesh, tmp_path / "arch.msh")
+    assert np.all(q > 0), f"{int((q <= 0).sum())} elements with minDetJac <= 0"
+    wall = np.unique(r.mesh.bfaces[r.mesh.bface_tag == 1])
+    x = r.mesh.points[wall]
+    assert (np.sqrt(igl.point_mesh_squared_distance(x, V, F)[0]) / local_radius(r.skeleton, x)).max() <= 1e-6
+    # the input wall sampled afresh (another seed than the run's), each sample to the mesh wall
+    from vesselhex.fidelity import sample_surface
+
+    smp, _ = sample_surface(V, F, 20000, seed=1)
+    d = np.sqrt(igl.point_mesh_squared_distance(smp, r.mesh.points, wall_triangles(r.mesh))[0])
+    assert (d / local_radius(r.skeleton, smp)).max() <= 0.1

@@ -137,6 +137,7 @@ def cmd_mesh(args, con: Console) -> int:
 
     result = mesh_file(args.input, order=args.order, n_el=args.n_el, level=args.level,
                        block_options=_block_options(args), scale=args.scale, skeleton_path=args.skeleton,
+                       retry=args.retry,
                        progress=con.progress())
     outputs = write_outputs(result, Path(args.output) if args.output else None,
                             Path(args.vtu) if args.vtu else None, args.msh_version, args.binary)
@@ -171,6 +172,15 @@ def _details(con: Console, result) -> None:
         if info.get("untangled"):
             u = info["untangled"]
             con.detail(f"untangle  {u['before']} folded element(s) -> {u['after']}, {u['moved']} nodes moved")
+    rt = result.report.get("fidelity_retry")
+    if rt:
+        if "failed" in rt:
+            con.detail(f"retry     {rt['tried']} (the input was missed by > 0.1 r): failed, {rt['failed']}")
+        else:
+            b, a = rt["before"], rt["after"]
+            con.detail(f"retry     {rt['tried']} (the input was missed by > 0.1 r): {b['samples_over']} samples "
+                       f"over, max {b['max']:.3g} r -> {a['samples_over']}, {a['max']:.3g} r; "
+                       f"{'kept' if rt['kept'] else 'not kept'}")
     caps = result.blocks.cap_names
     con.detail("caps      " + ", ".join(f"{n} r={r:.4g}" for n, r in zip(caps, result.blocks.cap_radius)))
 
@@ -364,6 +374,10 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--msh-version", default="4.1", choices=["4.1", "2.2"], help="gmsh file version (default 4.1)")
     m.add_argument("--binary", action="store_true", help="write binary .msh instead of ASCII")
     m.add_argument("--skeleton", default=None, help="surface input: use this skeleton instead of extracting one")
+    m.add_argument("--no-retry", action="store_false", dest="retry",
+                   help="surface input: where the mesh misses the surface by more than 0.1 local radii, do "
+                        "not mesh once more with four block layers per junction half-tube (by default that "
+                        "mesh is kept when it misses less and is as valid)")
     m.add_argument("--pictures", default=None, metavar="DIR",
                    help="also write skeleton.png, blocks.png, mesh.png, cut.png (1600x1200) and "
                         "quality_histogram.png (1600x1000) into DIR (needs the viz extra)")

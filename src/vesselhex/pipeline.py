@@ -394,9 +394,10 @@ def _is_vmtk_centreline(path: Path) -> bool:
 
 def mesh_file(path: str | Path, order: int = 2, n_el: int = 2, level: float = DEFAULT_LEVEL,
               block_options: BlockOptions | None = None, scale: float = 1.0, skeleton_path: str | Path | None = None,
-              progress: ProgressFn | None = None) -> Result:
+              progress: ProgressFn | None = None, retry: bool = True) -> Result:
     """Mesh a skeleton file (.json, .swc, SynthAorta .bin, VMTK .vtp) or a surface file
-    (.stl, .obj, .ply, .vtp, .vtk), telling them apart by themselves."""
+    (.stl, .obj, .ply, .vtp, .vtk), telling them apart by themselves. retry: surface input only
+    (surface_pipeline.mesh_surface_file)."""
     from vesselhex.skeleton.readers import read_skeleton
 
     path = Path(path)
@@ -409,7 +410,7 @@ def mesh_file(path: str | Path, order: int = 2, n_el: int = 2, level: float = DE
         from vesselhex.surface_pipeline import mesh_surface_file
 
         return mesh_surface_file(path, order=order, n_el=n_el, block_options=block_options, scale=scale,
-                                 skeleton_path=skeleton_path, progress=progress)
+                                 skeleton_path=skeleton_path, progress=progress, retry=retry)
     timer = Timer()
     with timer("read"):
         sk = read_skeleton(path)

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from vesselhex.blocks.build import BlockOptions
-from vesselhex.errors import InputError, OptionError
+from vesselhex.errors import InputError, MeshingError, OptionError
 from vesselhex.skeleton.graph import Skeleton
 
 # a cap and its terminal must be this close (in cap radii) to be matched
@@ -71,8 +71,30 @@ def _with_inlet(skeleton: Skeleton, caps: list, cap_term: dict[int, int], option
     return Skeleton(points=skeleton.points, radii=skeleton.radii, edges=skeleton.edges, names=names)
 
 
+def _fidelity_score(report: dict) -> tuple:
+    """(not proven valid, wall nodes released from the surface, input samples missed by more
+    than 0.1 r, largest miss) of a mesh of the surface."""
+    sj, fid = report["scaled_jacobian"], report["fidelity"]
+    invalid = sj["n_invalid"] + report["det_jacobian_bound"]["n_not_positive"]
+    return (invalid > 0, fid["nodes_to_surface_max"] > 1e-6, fid["surface_to_wall"]["n_over"],
+            fid["surface_to_wall"]["max"])
+
+
+def _better(new: tuple, old: tuple) -> bool:
+    """Whether a retried mesh (score `new`, see _fidelity_score) replaces the first: as valid,
+    no more wall nodes off the surface, and missing the input less by both counts (no more
+    samples over 0.1 r, a smaller largest miss): it costs quality where two layers were enough."""
+    return new[:2] <= old[:2] and new[2] <= old[2] and new[3] < old[3]
+
+
+def _score_dict(score: tuple) -> dict:
+    return {"valid": not score[0], "wall_nodes_released": bool(score[1]), "samples_over": int(score[2]),
+            "max": float(score[3])}
+
+
 def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_options: BlockOptions | None = None,
-                      scale: float = 1.0, skeleton_path: str | Path | None = None, progress=None):
+                      scale: float = 1.0, skeleton_path: str | Path | None = None, progress=None,
+                      retry: bool = True):
     """Mesh a triangulated vessel surface file (.stl, .obj, .ply, .vtp, .vtk).
 
     scale multiplies the surface (and a given skeleton) coordinates. skeleton_path: use this
@@ -80,10 +102,12 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
     pipeline.Result with triangles = (V, F) of the capped surface, caps, and timings for the
     stages read, skeleton, sdf, blocks, mesh, quality, fidelity (seconds); report["fidelity"]:
     fidelity.wall_fidelity of the mesh to the capped surface (a warning names where it misses by > 0.1 r).
+    retry: where the mesh misses the input by more than 0.1 r and its junctions have two block
+    layers per half-tube, mesh once more with four and keep the better (report["fidelity_retry"]).
     """
     from vesselhex.fidelity import far_message, wall_fidelity
     from vesselhex.implicit.sdf import SignedDistanceSurface
-    from vesselhex.pipeline import Result, Timer, build_and_mesh, check_order
+    from vesselhex.pipeline import Result, Timer, block_variants, build_and_mesh, check_order
     from vesselhex.quality import quality_report
 
     check_order(order, n_el)
@@ -109,12 +133,43 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
     planes = {t: (np.asarray(ps.caps[c].centre, float), np.asarray(ps.caps[c].normal, float))
               for c, t in cap_term.items()}
 
-    blocks, mesh, info = build_and_mesh(sk, sdf, order, n_el, opt, progress, timer, terminal_planes=planes or None)
-    with timer("quality"):
-        report = quality_report(mesh, n_not_proven=info["uncertified"])
-    report["block_variant"] = info
-    with timer("fidelity"):
-        report["fidelity"] = wall_fidelity(mesh, ps.V, ps.F, ps.wall_faces, sk, surface=sdf)
+    def attempt(options, auto):
+        blocks, mesh, info = build_and_mesh(sk, sdf, order, n_el, options, progress, timer,
+                                            terminal_planes=planes or None, auto=auto)
+        with timer("quality"):
+            report = quality_report(mesh, n_not_proven=info["uncertified"])
+        report["block_variant"] = info
+        with timer("fidelity"):
+            report["fidelity"] = wall_fidelity(mesh, ps.V, ps.F, ps.wall_faces, sk, surface=sdf)
+        return blocks, mesh, report
+
+    def recorded(options, auto):
+        """attempt, with the warnings it gave (re-issued only for the mesh that is kept)."""
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            out = attempt(options, auto)
+        return out, caught
+
+    (blocks, mesh, report), said = recorded(opt, True)
+    chosen = block_variants(opt, len(sk.junctions()))[report["block_variant"]["variant"]]
+    if retry and report["fidelity"]["surface_to_wall"]["n_over"] and chosen.junction_layers == 2 \
+            and len(sk.junctions()):
+        # the input is missed by more than 0.1 r: junction half-tubes of four block layers (an
+        # extra half-section on each side) follow the wall around an opening more closely, at
+        # some cost in quality where two layers were enough; kept only if they miss less
+        try:
+            alt, alt_said = recorded(dataclasses.replace(chosen, junction_layers=4), False)
+        except MeshingError as exc:
+            report["fidelity_retry"] = {"tried": "junction_layers=4", "kept": False, "failed": str(exc)}
+        else:
+            before, after = _fidelity_score(report), _fidelity_score(alt[2])
+            kept = _better(after, before)
+            if kept:
+                (blocks, mesh, report), said = alt, alt_said
+            report["fidelity_retry"] = {"tried": "junction_layers=4", "kept": kept,
+                                        "before": _score_dict(before), "after": _score_dict(after)}
+    for w in said:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     msg = far_message(report["fidelity"])
     if msg:
         warnings.warn(msg, stacklevel=2)
