@@ -120,6 +120,7 @@ def test_junctions_remeshed_with_four_layers_where_two_miss_the_input(tmp_path, 
     rt = r.report["fidelity_retry"]
     print(rt)
     assert rt["kept"] and rt["before"]["samples_over"] > 0
+    assert r.summary()["fidelity_retry"] == rt  # in `vesselhex mesh --json` too
     assert rt["after"]["max"] < rt["before"]["max"]
     # the plain run is the mesh the retry started from
     assert plain.report["fidelity"]["surface_to_wall"]["max"] == pytest.approx(rt["before"]["max"], rel=1e-9)

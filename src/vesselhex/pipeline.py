@@ -74,6 +74,7 @@ class Result:
             "groups": {"volume": list(self.mesh.region_names.values()),
                        "boundary": [self.mesh.tag_names[k] for k in sorted(self.mesh.tag_names)]},
             **({"fidelity": self.report["fidelity"]} if "fidelity" in self.report else {}),
+            **({"fidelity_retry": self.report["fidelity_retry"]} if "fidelity_retry" in self.report else {}),
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "peak_memory_mb": round(peak_memory_mb(), 1),
         }
