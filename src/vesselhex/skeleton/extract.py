@@ -17,7 +17,8 @@ Pipeline of `extract_skeleton`:
 4. vessel post-processing: spurs shorter than ``spur_factor`` x the junction radius pruned;
    with caps, terminals matched to caps (the cap centre becomes the terminal point), without
    caps the free ends are the terminals; junctions of degree > 3 split into degree-3 ones and
-   junctions closer than their radii reported (kept apart) via `warnings`; each branch smoothed and
+   junctions closer than their radii reported (kept apart) via `warnings`; side-branch junctions
+   slid along their parent to where the side branch's axis meets it; each branch smoothed and
    resampled at ``spacing`` x local radius; radius = distance to the vessel wall (cap triangles
    excluded, cap radius at cap terminals).
 """
