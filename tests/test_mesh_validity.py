@@ -28,8 +28,10 @@ CASES = {
     "35_35_r0.3": lambda: S.bifurcation(35, 35, 1.0, 0.3, 0.3),
     "3_70_r0.8_0.6": lambda: S.bifurcation(3, 70, 1.0, 0.8, 0.6),
 }
-KNOWN_BAD = {("35_35_r0.3", 2, 2), ("35_35_r0.3", 3, 1), ("35_35_r0.3", 3, 2),
-             ("3_70_r0.8_0.6", 2, 2), ("3_70_r0.8_0.6", 3, 2)}
+# generate_mesh alone, no untangling (the pipeline repairs these). (35_35_r0.3, 3, 1) and
+# (3_70_r0.8_0.6, 2 or 3, 2) were here too; they are valid as built (they passed as xfail for
+# two sessions) and now must stay so
+KNOWN_BAD = {("35_35_r0.3", 2, 2), ("35_35_r0.3", 3, 2)}
 
 
 @functools.lru_cache(maxsize=8)
