@@ -28,6 +28,9 @@ it (wall nodes k-1, k, k+1), c = 0 at the inner nodes, 1 at the wall.
 """
 from __future__ import annotations
 
+import copy
+import hashlib
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -306,7 +309,27 @@ def _arc_of(path: np.ndarray, P: np.ndarray, X: int) -> float:
     return float(arclength(P[path[: i + 1]])[-1])
 
 
+# layouts already computed, per surface: the block variants that differ only in options the
+# layout does not read (four-layer junctions, merging, side offsets) plan the same attachments
+_LAYOUTS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
 def _layout(surface, P, R, deg, chain, side, X, opt):
+    """`_layout_uncached`, remembered per surface (a copy each time: the plan edits it)."""
+    h = hashlib.sha1()
+    for a in (P, R, deg, chain, side):
+        h.update(np.ascontiguousarray(a).tobytes())
+    key = (int(X), float(opt.clean_ratio), h.digest())
+    try:
+        memo = _LAYOUTS.setdefault(surface, {})
+    except TypeError:  # a surface that cannot be weakly referenced: no memo
+        return _layout_uncached(surface, P, R, deg, chain, side, X, opt)
+    if key not in memo:
+        memo[key] = _layout_uncached(surface, P, R, deg, chain, side, X, opt)
+    return copy.deepcopy(memo[key])
+
+
+def _layout_uncached(surface, P, R, deg, chain, side, X, opt):
     """Opening, footprint and flare position of one side branch; None if it does not fit."""
     ch = Polyline(P[chain], branch_radii(R, chain, deg))
     r_side = R[side].astype(float).copy()
