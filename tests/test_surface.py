@@ -262,3 +262,19 @@ def test_a_spike_on_a_rim_is_trimmed_before_capping():
     assert len(ps.caps) == 2
     assert not np.any(np.all(np.isclose(ps.V, V[p]), axis=1))  # p trimmed away with its triangle
     np.testing.assert_allclose([c.radius for c in ps.caps], 1.0, rtol=0.02)
+
+
+@pytest.mark.parametrize("width", [2, 3])
+def test_unique_rows_matches_numpy_unique(width):
+    """The lexsort-based unique rows used for edge tables and duplicate triangles gives exactly
+    what np.unique(axis=0) gives: rows, first occurrences, inverse, counts (many repeats)."""
+    from vesselhex.surface.clean import unique_rows
+
+    A = np.random.default_rng(width).integers(-5, 40, size=(30000, width))
+    u, i, inv, c = np.unique(A, axis=0, return_index=True, return_inverse=True, return_counts=True)
+    U, I, INV, C = unique_rows(A)
+    np.testing.assert_array_equal(U, u)
+    np.testing.assert_array_equal(I, i)
+    np.testing.assert_array_equal(INV, inv.reshape(-1))
+    np.testing.assert_array_equal(C, c)
+    assert unique_rows(A[:0])[0].shape == (0, width)

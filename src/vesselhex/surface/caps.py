@@ -623,7 +623,7 @@ def _plane_split(V: np.ndarray, F: np.ndarray, region: np.ndarray, p0: np.ndarra
     cross01 = Rs[:, 0] * Rs[:, 1] < 0
     cross02 = Rs[:, 0] * Rs[:, 2] < 0
     allE = np.vstack([e01[cross01], e02[cross02]])
-    uE, inv = np.unique(allE, axis=0, return_inverse=True)
+    uE, _, inv, _ = clean.unique_rows(allE)
     t = hv[uE[:, 0]] / (hv[uE[:, 0]] - hv[uE[:, 1]])
     P = V[uE[:, 0]] + t[:, None] * (V[uE[:, 1]] - V[uE[:, 0]])
     P -= ((P - p0) @ a)[:, None] * a

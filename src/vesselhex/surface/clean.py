@@ -42,6 +42,26 @@ def triangle_double_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
 
 
+def unique_rows(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """np.unique(A, axis=0, return_index, return_inverse, return_counts) for an integer (k, w)
+    array, by one lexsort: the same rows in the same order (first column first), about 10x
+    faster (np.unique sorts the rows as opaque records). Returns (rows, index of each row's first
+    occurrence, inverse (k,), counts)."""
+    A = np.asarray(A)
+    if A.shape[0] == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return A.copy(), z, z, z
+    order = np.lexsort(A.T[::-1])
+    S = A[order]
+    start = np.r_[True, np.any(S[1:] != S[:-1], axis=1)]
+    group = np.cumsum(start) - 1
+    inverse = np.empty(A.shape[0], dtype=np.int64)
+    inverse[order] = group
+    first = order[start]  # lexsort is stable: the smallest original index of each group
+    counts = np.diff(np.r_[np.flatnonzero(start), A.shape[0]])
+    return S[start], first, inverse, counts
+
+
 def drop_bad_triangles(V: np.ndarray, F: np.ndarray, rel_tol: float = 1e-12) -> tuple[np.ndarray, dict]:
     """Drop triangles with a repeated vertex, with zero area (< (rel_tol*diag)^2) and duplicates.
 
@@ -52,7 +72,7 @@ def drop_bad_triangles(V: np.ndarray, F: np.ndarray, rel_tol: float = 1e-12) -> 
     d = rel_tol * bbox_diagonal(V)
     zero = triangle_double_areas(V, F) <= d * d
     F = F[~zero]
-    _, first = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
+    _, first, _, _ = unique_rows(np.sort(F, axis=1))
     keep = np.sort(first)
     counts = {"repeated": int(rep.sum()), "zero_area": int(zero.sum()), "duplicate": int(len(F) - len(keep))}
     return F[keep], counts
@@ -70,8 +90,8 @@ def edge_table(F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     (half-edge 3f+j goes F[f,j] -> F[f,(j+1)%3]), count (k,) faces per edge.
     """
     he = np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2)
-    E, he2e, count = np.unique(np.sort(he, axis=1), axis=0, return_inverse=True, return_counts=True)
-    return E, he2e.reshape(-1), count
+    E, _, he2e, count = unique_rows(np.sort(he, axis=1))
+    return E, he2e, count
 
 
 def face_components(F: np.ndarray) -> tuple[int, np.ndarray]:
@@ -132,7 +152,7 @@ def check_manifold_vertices(V: np.ndarray, F: np.ndarray) -> None:
     dst = np.concatenate([np.where(same, c_start[b], c_end[b]), np.where(same, c_end[b], c_start[b])])
     g = sp.coo_matrix((np.ones(len(src)), (src, dst)), shape=(3 * m, 3 * m))
     _, lab = connected_components(g, directed=False)
-    groups = np.unique(np.stack([Fv, lab], axis=1), axis=0)
+    groups = unique_rows(np.stack([Fv, lab], axis=1))[0]
     fans = np.bincount(groups[:, 0], minlength=len(V))
     bad = np.flatnonzero(fans > 1)
     if len(bad):
