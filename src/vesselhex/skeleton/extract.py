@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree
 from vesselhex.errors import InputError, MeshingError, OptionError
 from vesselhex.skeleton.contraction import contract, one_ring_areas
 from vesselhex.skeleton.graph import Skeleton
+from vesselhex.surface.clean import unique_rows
 
 
 class SkeletonWarning(UserWarning):
@@ -63,7 +64,7 @@ def merge_duplicate_vertices(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, 
 
 def _check_closed(F: np.ndarray) -> None:
     e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
+    counts = unique_rows(e)[3]
     if np.any(counts != 2):
         n_open = int(np.sum(counts == 1))
         raise InputError(
@@ -79,7 +80,7 @@ def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
 def _edge_graph(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
     """Unique undirected edges (k, 2) and the symmetric edge-length matrix (n, n)."""
     e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    e = np.unique(e, axis=0)
+    e = unique_rows(e)[0]
     w = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1) + 1e-300
     n = V.shape[0]
     G = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
@@ -168,7 +169,7 @@ def _cluster_tree(labels: np.ndarray, edges: np.ndarray, Vc: np.ndarray, V: np.n
     cpos /= cnt[:, None]
     a, b = labels[edges[:, 0]], labels[edges[:, 1]]
     m = a != b
-    pairs = np.unique(np.sort(np.column_stack([a[m], b[m]]), axis=1), axis=0)
+    pairs = unique_rows(np.sort(np.column_stack([a[m], b[m]]), axis=1))[0]
     if k == 1:
         return pos, cpos, np.zeros((0, 2), dtype=np.int64)
     dist = np.linalg.norm(cpos[pairs[:, 0]] - cpos[pairs[:, 1]], axis=1)
