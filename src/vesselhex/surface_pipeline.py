@@ -71,25 +71,21 @@ def _with_inlet(skeleton: Skeleton, caps: list, cap_term: dict[int, int], option
     return Skeleton(points=skeleton.points, radii=skeleton.radii, edges=skeleton.edges, names=names)
 
 
-def _fidelity_score(report: dict) -> tuple:
-    """(not proven valid, wall nodes released from the surface, input samples missed by more
-    than 0.1 r, largest miss) of a mesh of the surface."""
+def _fidelity_score(report: dict) -> dict:
+    """What decides between two meshes of one surface (report["fidelity_retry"] shows it)."""
     sj, fid = report["scaled_jacobian"], report["fidelity"]
     invalid = sj["n_invalid"] + report["det_jacobian_bound"]["n_not_positive"]
-    return (invalid > 0, fid["nodes_to_surface_max"] > 1e-6, fid["surface_to_wall"]["n_over"],
-            fid["surface_to_wall"]["max"])
+    return {"valid": invalid == 0, "wall_nodes_released": bool(fid["nodes_to_surface_max"] > 1e-6),
+            "samples_over": int(fid["surface_to_wall"]["n_over"]), "max": float(fid["surface_to_wall"]["max"])}
 
 
-def _better(new: tuple, old: tuple) -> bool:
-    """Whether a retried mesh (score `new`, see _fidelity_score) replaces the first: as valid,
-    no more wall nodes off the surface, and missing the input less by both counts (no more
-    samples over 0.1 r, a smaller largest miss): it costs quality where two layers were enough."""
-    return new[:2] <= old[:2] and new[2] <= old[2] and new[3] < old[3]
-
-
-def _score_dict(score: tuple) -> dict:
-    return {"valid": not score[0], "wall_nodes_released": bool(score[1]), "samples_over": int(score[2]),
-            "max": float(score[3])}
+def _better(new: dict, old: dict) -> bool:
+    """Whether a retried mesh (see _fidelity_score) replaces the first: valid where the first is
+    not, or as valid with no more wall nodes off the surface; and missing the input less by both
+    counts (no more samples over 0.1 r, a smaller largest miss): it costs quality where two
+    layers were enough."""
+    first = lambda d: (not d["valid"], d["wall_nodes_released"])  # noqa: E731
+    return first(new) <= first(old) and new["samples_over"] <= old["samples_over"] and new["max"] < old["max"]
 
 
 def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_options: BlockOptions | None = None,
@@ -166,8 +162,7 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
             kept = _better(after, before)
             if kept:
                 (blocks, mesh, report), said = alt, alt_said
-            report["fidelity_retry"] = {"tried": "junction_layers=4", "kept": kept,
-                                        "before": _score_dict(before), "after": _score_dict(after)}
+            report["fidelity_retry"] = {"tried": "junction_layers=4", "kept": kept, "before": before, "after": after}
     for w in said:
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     msg = far_message(report["fidelity"])

@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 from vesselhex.errors import InputError, MeshingError, OptionError
 from vesselhex.skeleton.contraction import contract, one_ring_areas
 from vesselhex.skeleton.graph import Skeleton
-from vesselhex.surface.clean import unique_rows
+from vesselhex.surface.clean import edge_table, unique_rows
 
 
 class SkeletonWarning(UserWarning):
@@ -63,8 +63,7 @@ def merge_duplicate_vertices(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, 
 
 
 def _check_closed(F: np.ndarray) -> None:
-    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    counts = unique_rows(e)[3]
+    counts = edge_table(F)[2]
     if np.any(counts != 2):
         n_open = int(np.sum(counts == 1))
         raise InputError(
@@ -79,8 +78,7 @@ def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
 
 def _edge_graph(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
     """Unique undirected edges (k, 2) and the symmetric edge-length matrix (n, n)."""
-    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    e = unique_rows(e)[0]
+    e = edge_table(F)[0]
     w = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1) + 1e-300
     n = V.shape[0]
     G = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
@@ -456,8 +454,7 @@ def _place_junctions(dense: list[np.ndarray], branches: list[list[int]], adj: li
         side, par = inc[order[0]], [inc[order[1]], inc[order[2]]]
         if r_branch[side[0]] > SIDE_RATIO * r_branch[[k for k, _ in par]].min():
             continue
-        Qs = [dense[k] if end == 0 else dense[k][::-1] for k, end in inc]
-        Q = {kk: q for kk, q in zip(inc, Qs)}
+        Q = {(k, end): dense[k] if end == 0 else dense[k][::-1] for k, end in inc}
         S = {kk: _arc(q) for kk, q in Q.items()}
         # parent halves' directions from the junction, one branch radius out
         u = [_at(Q[h], S[h], min(r_branch[h[0]], S[h][-1])) - X for h in par]
@@ -469,8 +466,9 @@ def _place_junctions(dense: list[np.ndarray], branches: list[list[int]], adj: li
         Ls = float(S[side][-1])
         other = branches[side[0]][-1] if side[1] == 0 else branches[side[0]][0]
         limit = 0.5 * Ls if len(adj[other]) >= 3 else Ls - 0.5 * rk
-        fit = _line(Q[side], S[side], a, min(a + 2.0 * rk, limit))
-        if fit is None or min(a + 2.0 * rk, limit) - a < rk:
+        b = min(a + 2.0 * rk, limit)
+        fit = _line(Q[side], S[side], a, b)
+        if fit is None or b - a < rk:
             continue
         c, e = fit
         best = (np.linalg.norm((X - c) - ((X - c) @ e) * e), None, 0.0)
