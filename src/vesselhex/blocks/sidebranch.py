@@ -59,6 +59,9 @@ TILT = 0.5             # the first section leans by this fraction of the branch'
 DISK_SLOPE = 75.0      # deg, the disk's ring quads dip below the parent's wall at the rim by this angle (swept
                        # 55 / 65 / 75 over SynthAorta 1-10: a steeper dip opens the angle at a ridge rim),
 DEPTH_CAP = 0.6        # ... sinking at most this fraction of the way down to the inner nodes
+LIP_DISK = True
+LIP_DEBUG = False
+FLARE_MAX = 150.0  # deg
 RING_PROFILE = "linear"  # flare rings between disk and section: "linear" (equal layers) or "smoothstep"
 
 
@@ -717,18 +720,10 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
     # Equal layers: the fillet's bend is shared by all of them (a smoothstep put half the flare's
     # height, and most of the bend, into the middle layer, whose wall face then curved far inward
     # of its straight edges and squeezed the wall elements; SynthAorta p1n4 folds 14 -> 7)
+    if LIP_DISK:
+        D_pos = _lip_disk(D_pos, _ring(surface, D_pos, B_pos, 1.0 / FLARE_LAYERS), disk, allv, O, S, new_v, v0)
     for f in np.arange(1, FLARE_LAYERS) / FLARE_LAYERS:
-        g = f if RING_PROFILE == "linear" else 3 * f**2 - 2 * f**3
-        X = (1 - g) * D_pos + g * B_pos
-        c = X[T.inner_id(0, 0)]
-        d = X[9:] - c
-        L = np.linalg.norm(d, axis=1)
-        t, hit = rays(surface, np.repeat(c[None], 8, axis=0), d / L[:, None], 2.0 * L)
-        X[9:] = np.where(hit[:, None], c + t[:, None] * d / L[:, None], X[9:])
-        for k in range(9):  # inner nodes along their wall node's ray, as in the template
-            if k != T.inner_id(0, 0):
-                wid, fr = int(T.INNER_RAY[k, 0]), T.INNER_RAY[k, 1]
-                X[k] = c + fr * (X[wid] - c)
+        X = _ring(surface, D_pos, B_pos, f)
         ids = np.arange(nxt, nxt + T.N_SECTION)
         nxt += T.N_SECTION
         new_v.extend(X)
@@ -738,6 +733,66 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
                             for r0, r1 in zip(rings[:-1], rings[1:])])
     H = np.concatenate([np.array(H, dtype=np.int64), flare])
     return np.array(new_v), H, S_pos[1, 1, 1]
+
+
+def _ring(surface, D_pos: np.ndarray, B_pos: np.ndarray, f: float) -> np.ndarray:
+    """(17, 3) flare ring at fraction f between the disk (D_pos) and the side branch's section
+    (B_pos): interpolated, its wall nodes cast onto the wall from the ring's centre (they follow
+    the fillet), its inner nodes along their wall node's ray as in the template."""
+    g = f if RING_PROFILE == "linear" else 3 * f**2 - 2 * f**3
+    X = (1 - g) * D_pos + g * B_pos
+    c = X[T.inner_id(0, 0)]
+    d = X[9:] - c
+    L = np.linalg.norm(d, axis=1)
+    t, hit = rays(surface, np.repeat(c[None], 8, axis=0), d / L[:, None], 2.0 * L)
+    X[9:] = np.where(hit[:, None], c + t[:, None] * d / L[:, None], X[9:])
+    for k in range(9):
+        if k != T.inner_id(0, 0):
+            wid, fr = int(T.INNER_RAY[k, 0]), T.INNER_RAY[k, 1]
+            X[k] = c + fr * (X[wid] - c)
+    return X
+
+
+def _lip_disk(D_pos, ring1, disk, allv, O, S, new_v, v0):
+    """Raise the disk's nodes next to a sharp lip. At rim node R the side pillow lies between the
+    section's inward direction a (R -> its inner node) and the disk (R -> disk node), the flare's
+    first layer between the disk and its wall edge f (R -> ring 1's wall node). Where the flare's
+    wall leaves at a sharp angle to the parent's wall (a knife-edge lip), the sunk disk leaves the
+    flare block more than FLARE_MAX at R (folded or flat); there the disk node moves to the
+    bisector of a and f (seen along the rim), keeping its distance."""
+    D = D_pos.copy()
+    for m in range(8):
+        w = 9 + m
+        R = D[w]
+        gx, gy = T.WALL_GRID[m]
+        dn = T.inner_id(int(gx), int(gy))
+        tang = D[9 + (m + 1) % 8] - D[9 + (m - 1) % 8]
+        tang /= np.linalg.norm(tang)
+        ia, ib = gx + 1, gy + 1
+        inner = allv[O[ia, ib, 0]]
+        def perp(v):
+            v = v - (v @ tang) * tang
+            return v / np.linalg.norm(v)
+        a_, f_, q_ = perp(inner - R), perp(ring1[w] - R), perp(D[dn] - R)
+        flare = np.degrees(np.arccos(np.clip(q_ @ f_, -1, 1)))
+        pillow = np.degrees(np.arccos(np.clip(q_ @ a_, -1, 1)))
+        # the disk direction's side of a and f: the span a -> q -> f
+        span = flare + pillow
+        if LIP_DEBUG:
+            print('LIP', m, 'flare %.0f pillow %.0f span %.0f' % (flare, pillow, span))
+        if flare <= FLARE_MAX:
+            continue
+        b = a_ + f_
+        b = b / np.linalg.norm(b) if np.linalg.norm(b) > 1e-9 else q_
+        if span > 180.0 + 1e-6 and b @ q_ < 0:
+            b = -b
+        vec = D[dn] - R
+        along = (vec @ tang) * tang
+        D[dn] = R + along + np.linalg.norm(vec - along) * b
+        sid = int(S[ia, ib, 1])
+        if sid >= v0:
+            new_v[sid - v0] = D[dn]
+    return D
 
 
 def removed_rows(a: Attachment, local: tuple, offset: int) -> np.ndarray:
