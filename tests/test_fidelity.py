@@ -13,6 +13,7 @@ import pytest
 
 from conftest import data_path
 from meshfactory import tube as cylinder
+from vesselhex.blocks.build import BlockOptions
 from vesselhex.fidelity import describe, far_message, local_radius, mesh_volume, wall_fidelity
 from vesselhex.io.msh import write_msh
 from vesselhex.skeleton.graph import Skeleton
@@ -111,12 +112,13 @@ def test_mesh_volume_equals_gmsh_gauss_integration(tube, gmsh_api, tmp_path):
 
 
 def test_the_coronary_fin_is_reported_with_its_thickness():
-    """The coronary phantom's known miss (a fin finer than the blocks, see test_surface_pipeline):
-    reported as a far place, its thickness equal to igl's signed distance along the normal."""
+    """A miss at a fin finer than the blocks: the coronary phantom's knife-edge lip (0.085 r
+    thick) meshed with the half-tube junction (attach=0; the default flared attachment follows
+    it): reported as a far place, its thickness equal to igl's signed distance along the normal."""
     path = data_path("surfaces", "coronary-phantom.stl")
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
-        r = mesh_surface_file(path, order=1, n_el=2)
+        r = mesh_surface_file(path, order=1, n_el=2, block_options=BlockOptions(attach=0.0))
     fid = r.report["fidelity"]
     assert fid["surface_to_wall"]["n_over"] > 0
     worst = fid["far"][0]
@@ -136,3 +138,4 @@ def test_the_coronary_fin_is_reported_with_its_thickness():
     th = t[back_inside[0]] / rr
     assert worst["thickness"] is not None
     assert abs(worst["thickness"] - th) <= 2e-3, (worst["thickness"], th)
+    assert worst["thickness"] < 0.15  # the lip, not some other place

@@ -1056,9 +1056,6 @@ def _batched_rays(surface, steps: list) -> list:
     return out
 
 
-CROTCH_SEEK = 0.0
-
-
 def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2, sec_rad, R, v0,
                      layers: int = 2):
     """Vertices (new) and hexes of one junction: 12 (layers=2) or 24 (layers=4) per branch.
@@ -1127,22 +1124,6 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
             a_i = ang(info["u"][slots[k]])
             delta = sector
         phi = a_i + 0.5 * delta
-        sought = False
-        if CROTCH_SEEK:
-            a0 = ang(info["u"][slots[k]])
-            fs = np.r_[phi, a0 + np.linspace(0.1, 0.9, 33) * sector]
-            ws = np.cos(fs)[:, None] * b0 + np.sin(fs)[:, None] * b1
-            tp, hp = yield np.repeat(M[None], len(fs), 0), ws, np.full(len(fs), reach)
-            tp = np.where(hp, tp, np.inf)
-            m = 1 + int(np.argmin(tp[1:]))
-            if 1 < m < len(fs) - 1 and tp[m] < CROTCH_SEEK * tp[0]:
-                fine = fs[m] + np.linspace(-1, 1, 21) * 0.025 * sector
-                ws = np.cos(fine)[:, None] * b0 + np.sin(fine)[:, None] * b1
-                tq, hq = yield np.repeat(M[None], len(fine), 0), ws, np.full(len(fine), reach)
-                tq = np.where(hq, tq, np.inf)
-                print('SEEK', np.round(Xp, 2).tolist(), k, 'phi', round(np.degrees(phi - a0)), '->', round(np.degrees(fine[np.argmin(tq)] - a0)), 't', round(float(tp[0]), 2), '->', round(float(tq.min()), 2))
-                phi = float(fine[int(np.argmin(tq))])
-                sought = True
         w = np.cos(phi) * b0 + np.sin(phi) * b1
         t2, h2 = yield M[None], w[None], np.array([reach])
         if not h2[0]:
@@ -1150,8 +1131,6 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
                                f" (value at centre {float(surface.value(M[None])[0]):.3g}, reach {reach:.3g}, "
                                f"angles {a_i:.3f} {a_j:.3f})")
         W2 = M + t2[0] * w
-        if sought:
-            print('SEEKW2', M.tolist(), d.tolist(), W2.tolist(), w.tolist())
         mids = []
         for A, B in ((top, W2), (W2, bot)):
             c = 0.5 * (A + B)
@@ -1161,19 +1140,7 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
             if nrm @ (c - M) < 0:
                 nrm = -nrm
             tt, hh = yield c[None], nrm[None], np.array([reach])
-            Wc = c + (tt[0] if hh[0] else 0.0) * nrm
-            if CROTCH_SEEK and sought:
-                h = float((c - M) @ d)
-                O = M + h * d
-                fs = np.r_[phi, phi + np.linspace(-0.4, 0.4, 33) * sector]
-                ws = np.cos(fs)[:, None] * b0 + np.sin(fs)[:, None] * b1
-                tp, hp = yield np.repeat(O[None], len(fs), 0), ws, np.full(len(fs), reach)
-                tp = np.where(hp, tp, np.inf)
-                m = 1 + int(np.argmin(tp[1:]))
-                if 1 < m < len(fs) - 1 and tp[m] < CROTCH_SEEK * tp[0]:
-                    print('SEEK-W', round(h, 2), np.round(Wc, 2).tolist(), '->', np.round(O + tp[m] * ws[m], 2).tolist())
-                    Wc = O + tp[m] * ws[m]
-            mids.append(Wc)
+            mids.append(c + (tt[0] if hh[0] else 0.0) * nrm)
         W1, W3 = mids
         Tn = [M + T.F_CORNER * (W3 - M), M + T.F_MID * (W2 - M), M + T.F_CORNER * (W1 - M)]
         own = np.array([Tn[0], Tn[1], Tn[2], W1, W2, W3])

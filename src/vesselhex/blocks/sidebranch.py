@@ -59,9 +59,8 @@ TILT = 0.5             # the first section leans by this fraction of the branch'
 DISK_SLOPE = 75.0      # deg, the disk's ring quads dip below the parent's wall at the rim by this angle (swept
                        # 55 / 65 / 75 over SynthAorta 1-10: a steeper dip opens the angle at a ridge rim),
 DEPTH_CAP = 0.6        # ... sinking at most this fraction of the way down to the inner nodes
-LIP_DISK = True
-LIP_DEBUG = False
-FLARE_MAX = 150.0  # deg
+LIP_DISK = True        # raise the disk's nodes at a sharp lip (_lip_disk), where that leaves the blocks better
+FLARE_MAX = 150.0      # deg, ... a lip: the flare's first block would open wider than this at the rim
 RING_PROFILE = "linear"  # flare rings between disk and section: "linear" (equal layers) or "smoothstep"
 
 
@@ -599,6 +598,28 @@ def set_rims(surface, atts, sec_v, sec_pos, sec_e1, sec_e2, sec_rad, sec_nrm) ->
 # ----------------------------------------------------------------------------- blocks
 def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.ndarray, sec_pos: np.ndarray,
                       sec_e1: np.ndarray, sec_e2: np.ndarray, side_sec: int, side_out: np.ndarray, v0: int):
+    """_attachment_blocks with the disk raised at sharp lips (_lip_disk), kept only where that
+    leaves the attachment's worst block corner better (larger smallest corner Jacobian)."""
+    args = (surface, a, sec_v, sec_vid, sec_pos, sec_e1, sec_e2, side_sec, side_out, v0)
+    raised = _attachment_blocks(*args, lip=LIP_DISK)
+    if not raised[3]:
+        return raised[:3]
+    plain = _attachment_blocks(*args, lip=False)
+    allv = sec_v.reshape(-1, 3)
+
+    def worst(out):
+        new_v, H, centre, _ = out
+        V = np.concatenate([allv, np.zeros((max(0, v0 - len(allv)), 3)), new_v])
+        V[sec_vid[a.secs[1], 9 + a.m_k]] = centre
+        J = corner_jacobians(V, H)
+        return float(np.where(np.all(J < 0, axis=1)[:, None], -J, J).min())
+
+    return (raised if worst(raised) > worst(plain) else plain)[:3]
+
+
+def _attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.ndarray, sec_pos: np.ndarray,
+                       sec_e1: np.ndarray, sec_e2: np.ndarray, side_sec: int, side_out: np.ndarray, v0: int,
+                       lip: bool = True):
     """New vertices (17 + 17 (FLARE_LAYERS - 1), 3) and hexes (16 + 12 FLARE_LAYERS, 8) of one attachment: 4 shrunken + 12 pillow blocks
     replacing the parent's 2 x 2 ring blocks under the opening, and the 12-block flare joining
     their O-grid top to the side branch's first section (side_sec, outward normal side_out).
@@ -720,8 +741,16 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
     # Equal layers: the fillet's bend is shared by all of them (a smoothstep put half the flare's
     # height, and most of the bend, into the middle layer, whose wall face then curved far inward
     # of its straight edges and squeezed the wall elements; SynthAorta p1n4 folds 14 -> 7)
-    if LIP_DISK:
-        D_pos = _lip_disk(D_pos, _ring(surface, D_pos, B_pos, 1.0 / FLARE_LAYERS), disk, allv, O, S, new_v, v0)
+    moved = False
+    if lip:
+        inner = np.array([allv[O[gx + 1, gy + 1, 0]] for gx, gy in T.WALL_GRID])
+        D_new = _lip_disk(D_pos, _ring(surface, D_pos, B_pos, 1.0 / FLARE_LAYERS), inner)
+        for gx, gy in T.WALL_GRID:
+            k = T.inner_id(int(gx), int(gy))
+            if np.any(D_new[k] != D_pos[k]):
+                moved = True
+                new_v[int(S[gx + 1, gy + 1, 1]) - v0] = D_new[k]
+        D_pos = D_new
     for f in np.arange(1, FLARE_LAYERS) / FLARE_LAYERS:
         X = _ring(surface, D_pos, B_pos, f)
         ids = np.arange(nxt, nxt + T.N_SECTION)
@@ -732,7 +761,7 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
     flare = np.concatenate([np.concatenate([r0[T.SECTION_QUADS], r1[T.SECTION_QUADS]], axis=1)
                             for r0, r1 in zip(rings[:-1], rings[1:])])
     H = np.concatenate([np.array(H, dtype=np.int64), flare])
-    return np.array(new_v), H, S_pos[1, 1, 1]
+    return np.array(new_v), H, S_pos[1, 1, 1], moved
 
 
 def _ring(surface, D_pos: np.ndarray, B_pos: np.ndarray, f: float) -> np.ndarray:
@@ -753,47 +782,39 @@ def _ring(surface, D_pos: np.ndarray, B_pos: np.ndarray, f: float) -> np.ndarray
     return X
 
 
-def _lip_disk(D_pos, ring1, disk, allv, O, S, new_v, v0):
-    """Raise the disk's nodes next to a sharp lip. At rim node R the side pillow lies between the
-    section's inward direction a (R -> its inner node) and the disk (R -> disk node), the flare's
-    first layer between the disk and its wall edge f (R -> ring 1's wall node). Where the flare's
-    wall leaves at a sharp angle to the parent's wall (a knife-edge lip), the sunk disk leaves the
-    flare block more than FLARE_MAX at R (folded or flat); there the disk node moves to the
-    bisector of a and f (seen along the rim), keeping its distance."""
+def _unit_across(v: np.ndarray, tang: np.ndarray) -> np.ndarray:
+    """v without its component along the unit vector tang, normalised."""
+    v = v - (v @ tang) * tang
+    return v / np.linalg.norm(v)
+
+
+def _lip_disk(D_pos: np.ndarray, ring1: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """The disk (17, 3) with its nodes next to a sharp lip raised. At rim node R (disk node 9 + m)
+    the side pillow lies between the section's inward direction a (R -> inner[m], the section's
+    inner node under R) and the disk (R -> disk node), the flare's first block between the disk
+    and its wall edge f (R -> ring 1's wall node). Where the flare's wall leaves the parent's
+    at a sharp angle (a knife-edge lip: the thin wall between the side branch and the parent
+    downstream), the sunk disk leaves that block wider than FLARE_MAX at R, flat or folded;
+    there the disk node moves, at the same distance from R, to the bisector of a and f (seen
+    along the rim): pillow and flare block get the same angle."""
     D = D_pos.copy()
     for m in range(8):
-        w = 9 + m
-        R = D[w]
-        gx, gy = T.WALL_GRID[m]
-        dn = T.inner_id(int(gx), int(gy))
+        R = D[9 + m]
+        dn = T.inner_id(*(int(g) for g in T.WALL_GRID[m]))
         tang = D[9 + (m + 1) % 8] - D[9 + (m - 1) % 8]
         tang /= np.linalg.norm(tang)
-        ia, ib = gx + 1, gy + 1
-        inner = allv[O[ia, ib, 0]]
-        def perp(v):
-            v = v - (v @ tang) * tang
-            return v / np.linalg.norm(v)
-        a_, f_, q_ = perp(inner - R), perp(ring1[w] - R), perp(D[dn] - R)
-        flare = np.degrees(np.arccos(np.clip(q_ @ f_, -1, 1)))
-        pillow = np.degrees(np.arccos(np.clip(q_ @ a_, -1, 1)))
-        # the disk direction's side of a and f: the span a -> q -> f
-        span = flare + pillow
-        if LIP_DEBUG:
-            print('LIP', m, 'flare %.0f pillow %.0f span %.0f' % (flare, pillow, span))
-        if flare <= FLARE_MAX:
+        a_, f_, q_ = (_unit_across(v - R, tang) for v in (inner[m], ring1[9 + m], D[dn]))
+        flare = np.degrees(np.arccos(np.clip(q_ @ f_, -1.0, 1.0)))
+        pillow = np.degrees(np.arccos(np.clip(q_ @ a_, -1.0, 1.0)))
+        if flare <= FLARE_MAX or np.linalg.norm(a_ + f_) < 1e-9:
             continue
-        b = a_ + f_
-        b = b / np.linalg.norm(b) if np.linalg.norm(b) > 1e-9 else q_
-        if span > 180.0 + 1e-6 and b @ q_ < 0:
+        b = (a_ + f_) / np.linalg.norm(a_ + f_)
+        if flare + pillow > 180.0:  # the disk side of a and f is the reflex one
             b = -b
         vec = D[dn] - R
         along = (vec @ tang) * tang
         D[dn] = R + along + np.linalg.norm(vec - along) * b
-        sid = int(S[ia, ib, 1])
-        if sid >= v0:
-            new_v[sid - v0] = D[dn]
     return D
-
 
 def removed_rows(a: Attachment, local: tuple, offset: int) -> np.ndarray:
     """Rows of the chain's ring blocks under the opening (2 layers x quads (k-1,k), (k,k+1)) in the
