@@ -150,3 +150,43 @@ def test_flare_scaled_jacobian_lower_bound(key):
     assert in_att.any()
     assert sj[in_att].min() >= 0.25, f"{key}: attachment min scaled Jacobian {sj[in_att].min():.3f}"
     assert sj.min() > 0
+
+
+def _disk_at_lip(flare_deg: float):
+    """A disk (17, 3) whose rim node 9 sits at R = (1, 0, 0) with the rim along z there; the
+    section's inner node straight down (-y), the flare's first wall edge at flare_deg above +x
+    (the parent's wall downstream is +x), the disk node at 214 deg (sunk below the wall, as
+    DISK_SLOPE makes it). Every other rim node has its flare edge along its disk edge."""
+    D = np.zeros((17, 3))
+    ang = np.arange(8) * np.pi / 4
+    D[9:] = np.c_[np.cos(ang), np.zeros(8), np.sin(ang)]          # rim on a circle in the x-z plane
+    for m, (gx, gy) in enumerate(SB.T.WALL_GRID):
+        D[SB.T.inner_id(int(gx), int(gy))] = 0.5 * D[9 + m]
+    R = D[9].copy()
+    q = np.radians(214.0)
+    D[SB.T.inner_id(1, 0)] = R + 0.6 * np.array([np.cos(q), np.sin(q), 0.0])
+    ring1 = D.copy()
+    for m, (gx, gy) in enumerate(SB.T.WALL_GRID):
+        ring1[9 + m] = D[SB.T.inner_id(int(gx), int(gy))]
+    f = np.radians(flare_deg)
+    ring1[9] = R + 0.5 * np.array([np.cos(f), np.sin(f), 0.0])
+    inner = D[9:] + np.array([0.0, -1.0, 0.0])
+    return D, ring1, inner, R
+
+
+def test_lip_disk_node_to_the_bisector():
+    """At a knife-edge lip (flare edge 27 deg above the parent's wall, section straight down,
+    disk sunk to 214 deg: the flare's first block would span 187 deg) the disk node moves to the
+    bisector of the section's face (270 deg) and the flare's (27 deg) on the disk's side,
+    148.5 deg, at the same distance; nothing else moves. A flare of 110 deg is left alone."""
+    D, ring1, inner, R = _disk_at_lip(27.0)
+    out = SB._lip_disk(D, ring1, inner)
+    k = SB.T.inner_id(1, 0)
+    v = out[k] - R
+    assert np.isclose(np.degrees(np.arctan2(v[1], v[0])), 148.5, atol=1e-9)
+    assert np.isclose(np.linalg.norm(v), 0.6) and abs(v[2]) < 1e-12
+    others = np.ones(17, dtype=bool)
+    others[k] = False
+    assert np.array_equal(out[others], D[others])
+    D2, ring2, inner2, _ = _disk_at_lip(104.0)  # flare block 110 deg: a smooth fillet
+    assert np.array_equal(SB._lip_disk(D2, ring2, inner2), D2)

@@ -76,13 +76,11 @@ def closed_volume(V: np.ndarray, F: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
 
 
-# Known gap (issue "From a triangulated vessel surface" stays open): at one junction of the
-# coronary phantom a side branch leaves its parent at a shallow angle, and the wall between them
-# ends in a sharp lip: a wedge about 0.1 r thick and 1.5 r long, at the edge of the branch's
-# opening. The junction's blocks span it (its hub's mid-section wall vertex stands 1.8 mm behind the
-# lip's tip, 10 degrees off it), so input samples on the lip are up to 0.8 r from the mesh wall;
-# the run reports that place and its thickness (fidelity.wall_fidelity, a warning).
-KNOWN_GAPS = {("coronary-phantom", "fidelity"): "coronary phantom: a sharp lip (0.1 r thick) at a side-branch opening"}
+# Known gap (issue "From a triangulated vessel surface" stays open): one junction of the coronary
+# phantom (three branches of similar radius, 2.1-2.9 mm) has two sharp carinas; the mesh wall
+# cuts their tips by 0.11 and 0.12 r (3 samples each of 20,000; p = 2, n_el = 2). The run reports
+# both places (fidelity.wall_fidelity, a warning). Its knife-edge lip (below) is followed.
+KNOWN_GAPS = {("coronary-phantom", "fidelity"): "coronary phantom: two sharp carinas of one junction cut by 0.11-0.12 r"}
 
 
 def _known_gap(request, *key):
@@ -294,3 +292,36 @@ def test_skeleton_command_writes_json_and_vtp(tmp_path, capsys):
     assert len(a.terminals()) == 3 and len(a.junctions()) == 1
     assert 0.5 < a.radii.max() < 4.0  # millimetres
     assert "inlet" in a.names.values()
+
+
+def _thin_samples(V: np.ndarray, F: np.ndarray, s: np.ndarray, tri: np.ndarray, r: np.ndarray,
+                  below: float = 0.15) -> np.ndarray:
+    """Whether each wall sample s (on triangle tri of the outward-oriented (V, F)) lies on a sheet
+    of solid thinner than below x r: igl's signed distance along the triangle's outward normal
+    turns positive (the solid) and negative again (the lumen beyond) within that depth."""
+    a, b, c = V[F[tri, 0]], V[F[tri, 1]], V[F[tri, 2]]
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    depth = np.linspace(0.01, below, 15)
+    x = s[:, None, :] + (depth[None, :, None] * r[:, None, None]) * n[:, None, :]
+    sd = igl.signed_distance(x.reshape(-1, 3), V, F)[0].reshape(len(s), -1)
+    inside = sd < 0
+    return np.any(~inside, axis=1) & np.any(inside & np.cumsum(~inside, axis=1).astype(bool), axis=1)
+
+
+def test_coronary_knife_edge_lip_followed(tmpdir_str):
+    """The coronary phantom's thin wall between a side branch leaving at ~50 deg and its parent
+    downstream ends in a knife-edge lip (0.085 r thick): every input sample on a sheet thinner
+    than 0.15 r is within 0.1 r of the p = 2 mesh wall (the flared attachment with the disk raised
+    at the lip; the half-tube junction misses it by 0.72-0.83 r, test_fidelity)."""
+    name = "coronary-phantom"
+    r, _ = run(name, 2, tmpdir_str)
+    ps = prepare_surface(surface_file(name))
+    Fw = ps.F[ps.wall_faces]
+    s, tri = sample_surface(ps.V, Fw, 20000, seed=0)
+    rr = local_radius(r.skeleton, s)
+    thin = _thin_samples(ps.V, ps.F, s, ps.wall_faces[tri], rr)
+    assert 3 <= thin.sum() <= 400, f"{thin.sum()} samples on the lip"
+    back = np.sqrt(igl.point_mesh_squared_distance(s[thin], r.mesh.points, wall_triangles(r.mesh))[0]) / rr[thin]
+    print(f"{thin.sum()} samples on sheets < 0.15 r thick: mesh wall max {back.max():.3g} r")
+    assert back.max() <= 0.10

@@ -16,7 +16,10 @@ them) and whose third branch is thin (radius <= BlockOptions.attach x the parent
   is unchanged) and whose top is a 12-quad O-grid disk inside the opening, its perimeter the rim,
   its centre (node k of `mid`, moved onto the parent's virtual wall) no longer a wall vertex. The
   disk sinks below the wall (DISK_SLOPE at the rim): the wall is smooth across the rim, and a disk
-  lying on it would give the flare's ring blocks a flat angle there;
+  lying on it would give the flare's ring blocks a flat angle there. At a knife-edge lip (the flare's
+  wall leaving the parent's at a sharp angle, e.g. downstream of a branch at 50 deg) the sunk disk
+  would fold the flare's first block at the rim instead: there the disk is raised to the bisector
+  of the pillow's and the flare's faces (_lip_disk), where that leaves the blocks better;
 - a flare of FLARE_LAYERS x 12 blocks joining the disk to the side branch's first section (clean,
   FLARE_GAP r_b outside the parent's tube; an inclined branch's leans towards the parent); the
   intermediate rings' wall nodes are cast onto the fillet.
