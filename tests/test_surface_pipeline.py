@@ -186,11 +186,11 @@ def test_wall_fidelity(tmpdir_str, name, request):
 @pytest.mark.parametrize("name", SURFACES)
 def test_fidelity_retry_only_where_the_input_is_missed(tmpdir_str, name):
     """A mesh that misses the input by more than 0.1 r is made once more with four block layers
-    per junction half-tube, and that one is kept only if it is as valid, keeps its wall nodes on
-    the surface as well, and misses less by both counts (samples over 0.1 r, largest miss). On
-    the shared surfaces only the coronary misses; its four-layer mesh has fewer samples over
-    (11 against 14) but misses the lip by more (0.836 r against 0.829 r when this was written),
-    so the two-layer one stays."""
+    per half-tube at the junctions near the places missed, and that one is kept only if it is as
+    valid, keeps its wall nodes on the surface as well, and misses less by both counts (samples
+    over 0.1 r, largest miss). On the shared surfaces only the coronary misses, at two carinas of
+    one junction; with four layers there those are followed, but its lip is missed by 0.157 r
+    (3 samples against 6, 0.157 r against 0.124 r when this was written), so the first stays."""
     r, _ = run(name, 2, tmpdir_str)
     fid = r.report["fidelity"]["surface_to_wall"]
     rt = r.report.get("fidelity_retry")
@@ -205,6 +205,7 @@ def test_fidelity_retry_only_where_the_input_is_missed(tmpdir_str, name):
     assert rt["kept"] == better
     if name == "coronary-phantom":
         assert not rt["kept"]
+        assert rt["tried"].startswith("junction_layers=4 near ")  # its misses are at a junction
 
 
 # ------------------------------------------------------------------------------ units

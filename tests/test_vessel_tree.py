@@ -66,3 +66,24 @@ def test_tree_meshes_valid_in_gmsh(gmsh_api, tmp_path):
     q = gmsh_min_det_jac(gmsh_api, r.mesh, tmp_path / "tree.msh")
     print(f"vessel tree, 5 generations: {r.blocks.n_blocks} blocks, {q.size} elements, min minDetJac {q.min():.3g}")
     assert q.size == r.mesh.n_cells and np.all(q > 0), f"{np.count_nonzero(q <= 0)} invalid"
+
+
+def test_four_layers_only_near_the_given_points():
+    """BlockOptions.four_layers_near: the junction whose centre is within NEAR_RADII of its radius
+    of a given point gets four block layers per half-tube (72 blocks at a bifurcation instead of
+    36), every other junction keeps two; no point, no change. The structure stays valid."""
+    from vesselhex.blocks.build import BlockOptions, build_blocks
+    from vesselhex.implicit.convolution import ConvolutionSurface
+    from blockfactory import assert_valid_conforming
+
+    sk = vessel_tree(3, seed=0)
+    surface = ConvolutionSurface(sk)
+    J = sk.junctions()
+    assert len(J) == 3
+    plain = build_blocks(sk, surface, BlockOptions(attach=0.0))
+    one = build_blocks(sk, surface, BlockOptions(attach=0.0, four_layers_near=(tuple(sk.points[J[1]] + 0.5 * sk.radii[J[1]]),)))
+    count = lambda b: np.sort(np.unique(b.block_branch[b.block_branch < 0], return_counts=True)[1])  # noqa: E731
+    assert count(plain).tolist() == [36, 36, 36]
+    assert count(one).tolist() == [36, 36, 72]
+    assert one.n_blocks == plain.n_blocks + 36
+    assert_valid_conforming(one, n_caps=int(np.count_nonzero(sk.degree() == 1)))

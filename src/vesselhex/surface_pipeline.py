@@ -71,6 +71,19 @@ def _with_inlet(skeleton: Skeleton, caps: list, cap_term: dict[int, int], option
     return Skeleton(points=skeleton.points, radii=skeleton.radii, edges=skeleton.edges, names=names)
 
 
+def _near_junctions(sk: Skeleton, places: list) -> tuple:
+    """The places (k, 3) within NEAR_RADII of its radius of a junction point, as (x, y, z)
+    tuples (BlockOptions.four_layers_near)."""
+    from vesselhex.blocks.build import NEAR_RADII
+
+    J = sk.junctions()
+    x = np.asarray(places, dtype=float).reshape(-1, 3)
+    if not len(J) or not len(x):
+        return ()
+    d = np.linalg.norm(x[:, None, :] - sk.points[J][None], axis=2) / sk.radii[J][None]
+    return tuple(tuple(float(c) for c in p) for p in x[np.min(d, axis=1) <= NEAR_RADII])
+
+
 def _fidelity_score(report: dict) -> dict:
     """What decides between two meshes of one surface (report["fidelity_retry"] shows it)."""
     sj, fid = report["scaled_jacobian"], report["fidelity"]
@@ -152,17 +165,25 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
             and len(sk.junctions()):
         # the input is missed by more than 0.1 r: junction half-tubes of four block layers (an
         # extra half-section on each side) follow the wall around an opening more closely, at
-        # some cost in quality where two layers were enough; kept only if they miss less
+        # some cost in quality where two layers were enough. So only the junctions near the
+        # places missed get them (all junctions when no miss is near one); kept only if they
+        # miss less
+        near = _near_junctions(sk, [f["centre"] for f in report["fidelity"]["far"]])
+        if near:
+            alt_opt, tried = dataclasses.replace(chosen, four_layers_near=near), \
+                f"junction_layers=4 near {len(near)} place(s) missed"
+        else:
+            alt_opt, tried = dataclasses.replace(chosen, junction_layers=4), "junction_layers=4"
         try:
-            alt, alt_said = recorded(dataclasses.replace(chosen, junction_layers=4), False)
+            alt, alt_said = recorded(alt_opt, False)
         except MeshingError as exc:
-            report["fidelity_retry"] = {"tried": "junction_layers=4", "kept": False, "failed": str(exc)}
+            report["fidelity_retry"] = {"tried": tried, "kept": False, "failed": str(exc)}
         else:
             before, after = _fidelity_score(report), _fidelity_score(alt[2])
             kept = _better(after, before)
             if kept:
                 (blocks, mesh, report), said = alt, alt_said
-            report["fidelity_retry"] = {"tried": "junction_layers=4", "kept": kept, "before": before, "after": after}
+            report["fidelity_retry"] = {"tried": tried, "kept": kept, "before": before, "after": after}
     for w in said:
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     msg = far_message(report["fidelity"])

@@ -49,6 +49,9 @@ class BlockOptions:
                  junction of higher degree: their openings overlap (0 disables merging).
     junction_layers: block layers per half-tube of a junction, 2 (the paper's) or 4 (an extra
                  half-section on each side: shorter blocks along the sweep);
+    four_layers_near: points (k, 3), in the skeleton's units: junctions whose centre is within
+                 NEAR_RADII of their radius of one of them get four layers whatever
+                 junction_layers says (the surface path's retry: only where the mesh missed);
     sharp:       junctions whose two closest branches diverge by less than this angle (deg) are
                  centred further towards the carina (0 disables);
     carina:      ... that far (in branch radii) before the carina.
@@ -73,6 +76,7 @@ class BlockOptions:
     merge: float = 1.5
     merge_by: str = "branch"
     junction_layers: int = 2
+    four_layers_near: tuple = ()
     sharp: float = 50.0
     carina: float = 1.5
     side: float = 0.0
@@ -87,6 +91,12 @@ class BlockOptions:
             raise OptionError(f"clean_ratio must be > 1, got {self.clean_ratio}")
         if self.margin < 0 or self.min_gap <= 0:
             raise OptionError("margin must be >= 0 and min_gap > 0")
+        near = np.asarray(self.four_layers_near, dtype=float)
+        if near.size and (near.ndim != 2 or near.shape[1] != 3 or not np.all(np.isfinite(near))):
+            raise OptionError("four_layers_near must be a list of (x, y, z) points")
+
+
+NEAR_RADII = 3.0  # BlockOptions.four_layers_near: a point this far (x the junction's radius) or closer
 
 
 # ----------------------------------------------------------------------------- polylines
@@ -588,9 +598,15 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
     # built side by side, each numbering its new vertices from `first` (it refers to no other
     # junction's): renumbered after the ones before it
     first = nv
+    near = np.asarray(opt.four_layers_near, dtype=float).reshape(-1, 3)
+
+    def layers(info) -> int:
+        d = np.linalg.norm(near - info["X"], axis=1) if len(near) else np.zeros(0)
+        return 4 if np.any(d <= NEAR_RADII * float(R[info["point"]])) else opt.junction_layers
+
     built = _batched_rays(surface, [
         _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2, sec_rad, R,
-                         first, layers=opt.junction_layers) for info in jinfo])
+                         first, layers=layers(info)) for info in jinfo])
     for jn, (info, (jv, jh)) in enumerate(zip(jinfo, built)):
         jh = np.where(jh >= first, jh + (nv - first), jh)
         vertices.append(jv)
