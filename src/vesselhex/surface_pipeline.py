@@ -72,16 +72,14 @@ def _with_inlet(skeleton: Skeleton, caps: list, cap_term: dict[int, int], option
 
 
 def _near_junctions(sk: Skeleton, places: list) -> tuple:
-    """The places (k, 3) within NEAR_RADII of its radius of a junction point, as (x, y, z)
-    tuples (BlockOptions.four_layers_near)."""
-    from vesselhex.blocks.build import NEAR_RADII
+    """The places (k, 3) near a junction point (blocks.build.within_reach), as (x, y, z) tuples
+    (BlockOptions.four_layers_near)."""
+    from vesselhex.blocks.build import within_reach
 
     J = sk.junctions()
     x = np.asarray(places, dtype=float).reshape(-1, 3)
-    if not len(J) or not len(x):
-        return ()
-    d = np.linalg.norm(x[:, None, :] - sk.points[J][None], axis=2) / sk.radii[J][None]
-    return tuple(tuple(float(c) for c in p) for p in x[np.min(d, axis=1) <= NEAR_RADII])
+    near = within_reach(x, sk.points[J], sk.radii[J]).any(axis=1)
+    return tuple(tuple(float(c) for c in p) for p in x[near])
 
 
 def _fidelity_score(report: dict) -> dict:
@@ -112,7 +110,8 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
     stages read, skeleton, sdf, blocks, mesh, quality, fidelity (seconds); report["fidelity"]:
     fidelity.wall_fidelity of the mesh to the capped surface (a warning names where it misses by > 0.1 r).
     retry: where the mesh misses the input by more than 0.1 r and its junctions have two block
-    layers per half-tube, mesh once more with four and keep the better (report["fidelity_retry"]).
+    layers per half-tube, mesh once more with four at the junctions near the places missed (at
+    every junction when none is near) and keep the better (report["fidelity_retry"]).
     """
     from vesselhex.fidelity import far_message, wall_fidelity
     from vesselhex.implicit.sdf import SignedDistanceSurface

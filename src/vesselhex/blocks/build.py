@@ -99,6 +99,15 @@ class BlockOptions:
 NEAR_RADII = 3.0  # BlockOptions.four_layers_near: a point this far (x the junction's radius) or closer
 
 
+def within_reach(places: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """(p, c) bool: place i within NEAR_RADII x radii[j] of junction centre j (places (p, 3),
+    centres (c, 3), radii (c,)), the rule of BlockOptions.four_layers_near."""
+    places = np.asarray(places, dtype=float).reshape(-1, 3)
+    centres = np.asarray(centres, dtype=float).reshape(-1, 3)
+    d = np.linalg.norm(places[:, None, :] - centres[None], axis=2)
+    return d <= NEAR_RADII * np.asarray(radii, dtype=float).reshape(1, -1)
+
+
 # ----------------------------------------------------------------------------- polylines
 def branch_paths(sk: Skeleton) -> list[np.ndarray]:
     """Chains of point ids between key points (terminals and junctions), each starting at a key point."""
@@ -598,11 +607,9 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
     # built side by side, each numbering its new vertices from `first` (it refers to no other
     # junction's): renumbered after the ones before it
     first = nv
-    near = np.asarray(opt.four_layers_near, dtype=float).reshape(-1, 3)
-
     def layers(info) -> int:
-        d = np.linalg.norm(near - info["X"], axis=1) if len(near) else np.zeros(0)
-        return 4 if np.any(d <= NEAR_RADII * float(R[info["point"]])) else opt.junction_layers
+        near = within_reach(opt.four_layers_near, info["X"], [R[info["point"]]])
+        return 4 if near.any() else opt.junction_layers
 
     built = _batched_rays(surface, [
         _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1, sec_e2, sec_rad, R,

@@ -614,8 +614,7 @@ def attachment_blocks(surface, a: Attachment, sec_v: np.ndarray, sec_vid: np.nda
         new_v, H, centre, _ = out
         V = np.concatenate([allv, np.zeros((max(0, v0 - len(allv)), 3)), new_v])
         V[sec_vid[a.secs[1], 9 + a.m_k]] = centre
-        J = corner_jacobians(V, H)
-        return float(np.where(np.all(J < 0, axis=1)[:, None], -J, J).min())
+        return float(_oriented_min_jacobian(V, H).min())
 
     return (raised if worst(raised) > worst(plain) else plain)[:3]
 
@@ -895,12 +894,17 @@ def place_virtual_walls(atts: list, sec_v: np.ndarray, sec_pos) -> None:
         sec_v[sm, 9 + a.m_k] = sec_pos[sm] + virtual_radius(sec_v[sm], sec_pos[sm], a.m_k) * a.dir_k
 
 
+def _oriented_min_jacobian(V: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """(n,) smallest corner Jacobian of each block, sign-flipped for blocks whose corners are all
+    negative (merely inverted: _orient turns them later)."""
+    J = corner_jacobians(V, H)
+    return np.where(np.all(J < 0, axis=1)[:, None], -J, J).min(axis=1)
+
+
 def folded(atts: list, V: np.ndarray, H: np.ndarray, hb: np.ndarray, first: int) -> set:
     """Junction points X of the attachments with a folded block (attachment i's blocks have
     block_branch -(first + i)); corner Jacobians all negative count as merely inverted."""
     if not atts:
         return set()
-    J = corner_jacobians(V, H)
-    flip = np.all(J < 0, axis=1)
-    ok = np.where(flip[:, None], -J, J).min(axis=1) > 0
+    ok = _oriented_min_jacobian(V, H) > 0
     return {atts[-int(b) - first].X for b in np.unique(hb[~ok]) if -int(b) >= first}
