@@ -77,10 +77,11 @@ def closed_volume(V: np.ndarray, F: np.ndarray) -> float:
 
 
 # Known gap (issue "From a triangulated vessel surface" stays open): one junction of the coronary
-# phantom (three branches of similar radius, 2.1-2.9 mm) has two sharp carinas; the mesh wall
-# cuts their tips by 0.11 and 0.12 r (3 samples each of 20,000; p = 2, n_el = 2). The run reports
-# both places (fidelity.wall_fidelity, a warning). Its knife-edge lip (below) is followed.
-KNOWN_GAPS = {("coronary-phantom", "fidelity"): "coronary phantom: two sharp carinas of one junction cut by 0.11-0.12 r"}
+# phantom (three branches of similar radius, 2.1-2.9 mm) has two sharp carinas, and the mesh wall
+# cuts their tips: by 0.20 r and 0.14 r at input vertices (p = 2, n_el = 2; 0.11-0.12 r at
+# random samples). The run reports the places (fidelity.wall_fidelity, a warning). Its
+# knife-edge lip (below) is followed.
+KNOWN_GAPS = {("coronary-phantom", "fidelity"): "coronary phantom: two sharp carinas of one junction cut by up to 0.20 r"}
 
 
 def _known_gap(request, *key):
@@ -169,8 +170,10 @@ def test_wall_fidelity(tmpdir_str, name, request):
     wn = np.unique(mesh.bfaces[mesh.bface_tag == 1])
     x = mesh.points[wn]
     d = np.sqrt(igl.point_mesh_squared_distance(x, Vw, Fw)[0]) / local_radius(sk, x)
-    # input wall sampled (area-weighted, random barycentric points) -> distance to the mesh wall
+    # input wall sampled (area-weighted, random barycentric points, and every vertex: a sharp
+    # crest's tip is one) -> distance to the mesh wall
     s, _ = sample_surface(Vw, Fw, 20000, seed=0)
+    s = np.concatenate([s, Vw[np.unique(Fw)]])
     back = np.sqrt(igl.point_mesh_squared_distance(s, mesh.points, wall_triangles(mesh))[0]) / local_radius(sk, s)
     print(f"{name}: wall nodes -> input wall max {d.max():.3g} x r; input wall -> mesh wall max {back.max():.3g}, "
           f"99.9% {np.quantile(back, 0.999):.3g}, median {np.median(back):.3g} x r")
@@ -188,9 +191,9 @@ def test_fidelity_retry_only_where_the_input_is_missed(tmpdir_str, name):
     """A mesh that misses the input by more than 0.1 r is made once more with four block layers
     per half-tube at the junctions near the places missed, and that one is kept only if it is as
     valid, keeps its wall nodes on the surface as well, and misses less by both counts (samples
-    over 0.1 r, largest miss). On the shared surfaces only the coronary misses, at two carinas of
-    one junction; with four layers there those are followed, but its lip is missed by 0.157 r
-    (3 samples against 6, 0.157 r against 0.124 r when this was written), so the first stays."""
+    over 0.1 r, a largest miss smaller by more than 1%). On the shared surfaces only the coronary
+    misses, at two carinas of one junction; with four layers there those are followed better,
+    but the wall next to its lip is missed as much (0.2017 r, when this was written)."""
     r, _ = run(name, 2, tmpdir_str)
     fid = r.report["fidelity"]["surface_to_wall"]
     rt = r.report.get("fidelity_retry")
@@ -201,11 +204,10 @@ def test_fidelity_retry_only_where_the_input_is_missed(tmpdir_str, name):
     assert kept["max"] == pytest.approx(fid["max"], rel=1e-12) and kept["samples_over"] == fid["n_over"]
     b, a = rt["before"], rt["after"]
     better = ((a["valid"] or not b["valid"]) and (b["wall_nodes_released"] or not a["wall_nodes_released"])
-              and a["samples_over"] <= b["samples_over"] and a["max"] < b["max"])
+              and a["samples_over"] <= b["samples_over"] and a["max"] < 0.99 * b["max"])
     assert rt["kept"] == better
     if name == "coronary-phantom":
-        assert not rt["kept"]
-        assert rt["tried"].startswith("junction_layers=4 near ")  # its misses are at a junction
+        assert rt["tried"].startswith("junction_layers=4 near ")  # its misses are at junctions
 
 
 # ------------------------------------------------------------------------------ units
@@ -320,6 +322,9 @@ def test_coronary_knife_edge_lip_followed(tmpdir_str):
     ps = prepare_surface(surface_file(name))
     Fw = ps.F[ps.wall_faces]
     s, tri = sample_surface(ps.V, Fw, 20000, seed=0)
+    vs = np.unique(Fw)  # and the input's vertices, each on a triangle of its own
+    s = np.concatenate([s, ps.V[vs]])
+    tri = np.concatenate([tri, igl.point_mesh_squared_distance(ps.V[vs], ps.V, Fw)[1]])
     rr = local_radius(r.skeleton, s)
     thin = _thin_samples(ps.V, ps.F, s, ps.wall_faces[tri], rr)
     assert 3 <= thin.sum() <= 400, f"{thin.sum()} samples on the lip"

@@ -156,8 +156,9 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
                   samples: np.ndarray | None = None) -> dict:
     """Fidelity of mesh to the capped input surface (V, F); wall_faces: (m,) face ids of the wall
     (not the caps). surface: the implicit surface the mesh was projected on (for the thickness of
-    the input where it is missed; optional). samples: (n, 3) points of the input wall to use
-    instead of n_samples random ones (seed). Returns a JSON-ready dict (distances in local radii):
+    the input where it is missed; optional). The input wall is sampled at n_samples random
+    points (seed) and at its vertices; samples: (n, 3) points of the input wall to use instead.
+    Returns a JSON-ready dict (distances in local radii):
     nodes_to_surface_max, surface_to_wall {max, p999, median, n_over, n}, tol, far [{centre,
     samples, max, thickness}] (worst first), volume_ratio (mesh / enclosed by (V, F))."""
     import igl
@@ -168,7 +169,12 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     xn = mesh.points[wn]
     d_nodes = np.sqrt(igl.point_mesh_squared_distance(xn, V, Fw)[0]) / local_radius(skeleton, xn)
     if samples is None:
+        # random points, and the input's own vertices: a sharp crest's tip is a vertex, and
+        # random points come near it rarely
         s, f = sample_surface(V, Fw, n_samples, seed)
+        vs = np.unique(Fw)
+        s = np.concatenate([s, V[vs]])
+        f = np.concatenate([f, igl.point_mesh_squared_distance(V[vs], V, Fw)[1]])
     else:
         s = np.asarray(samples, dtype=np.float64)
         f = igl.point_mesh_squared_distance(s, V, Fw)[1]

@@ -22,6 +22,10 @@ from vesselhex.skeleton.graph import Skeleton
 
 # a cap and its terminal must be this close (in cap radii) to be matched
 MAX_CAP_TERMINAL_DISTANCE = 2.0
+# a retried mesh must miss the input by this fraction less (its largest miss) to be kept: two
+# meshes that miss different places by the same amount are a tie, and the first has the better
+# quality (coronary phantom: both 0.2017 r, min scaled Jacobian 0.129 against 0.082)
+RETRY_GAIN = 0.01
 
 
 def prepare(path: str | Path, scale: float = 1.0):
@@ -93,10 +97,11 @@ def _fidelity_score(report: dict) -> dict:
 def _better(new: dict, old: dict) -> bool:
     """Whether a retried mesh (see _fidelity_score) replaces the first: valid where the first is
     not, or as valid with no more wall nodes off the surface; and missing the input less by both
-    counts (no more samples over 0.1 r, a smaller largest miss): it costs quality where two
-    layers were enough."""
+    counts (no more samples over 0.1 r, a largest miss smaller by more than RETRY_GAIN of it):
+    it costs quality where two layers were enough."""
     first = lambda d: (not d["valid"], d["wall_nodes_released"])  # noqa: E731
-    return first(new) <= first(old) and new["samples_over"] <= old["samples_over"] and new["max"] < old["max"]
+    return (first(new) <= first(old) and new["samples_over"] <= old["samples_over"]
+            and new["max"] < (1.0 - RETRY_GAIN) * old["max"])
 
 
 def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_options: BlockOptions | None = None,
