@@ -125,7 +125,7 @@ def test_the_coronary_fin_is_reported_with_its_thickness():
     assert any("misses the input surface" in str(x.message) for x in w)
     # independent thickness: igl's signed distance to the capped surface along the outward normal
     ps = prepare_surface(path)
-    x = np.array(worst["centre"])
+    x = np.array(worst["thickness_at"])  # the place's worst sample inside a triangle
     _, f, _ = igl.point_mesh_squared_distance(x[None], ps.V, ps.F)
     a, b, c = ps.V[ps.F[f[0]]]
     n = np.cross(b - a, c - a)

@@ -160,7 +160,8 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     points (seed) and at its vertices; samples: (n, 3) points of the input wall to use instead.
     Returns a JSON-ready dict (distances in local radii):
     nodes_to_surface_max, surface_to_wall {max, p999, median, n_over, n}, tol, far [{centre,
-    samples, max, thickness}] (worst first), volume_ratio (mesh / enclosed by (V, F))."""
+    samples, max, thickness, thickness_at}] (worst first; the solid's thickness outwards from
+    the point thickness_at, the worst sample of the place inside a triangle), volume_ratio (mesh / enclosed by (V, F))."""
     import igl
 
     V = np.asarray(V, dtype=np.float64)
@@ -173,11 +174,13 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
         # random points come near it rarely
         s, f = sample_surface(V, Fw, n_samples, seed)
         vs = np.unique(Fw)
+        on_face = np.arange(len(s) + len(vs)) < len(s)
         s = np.concatenate([s, V[vs]])
         f = np.concatenate([f, igl.point_mesh_squared_distance(V[vs], V, Fw)[1]])
     else:
         s = np.asarray(samples, dtype=np.float64)
         f = igl.point_mesh_squared_distance(s, V, Fw)[1]
+        on_face = np.ones(len(s), dtype=bool)
     nrm = np.cross(V[Fw[f, 1]] - V[Fw[f, 0]], V[Fw[f, 2]] - V[Fw[f, 0]])
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     r = local_radius(skeleton, s)
@@ -187,9 +190,12 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     for c in _clusters(s[over], d[over], r[over]):
         idx = over[c]
         k = idx[0]
-        th = float(_thickness(surface, s[k:k + 1], nrm[k:k + 1], r[k:k + 1])[0]) if surface is not None else None
+        # the thickness along a triangle's normal: from the worst sample inside a triangle (a
+        # vertex on a knife edge has no normal of its own)
+        kt = idx[on_face[idx]][0] if on_face[idx].any() else k
+        th = float(_thickness(surface, s[kt:kt + 1], nrm[kt:kt + 1], r[kt:kt + 1])[0]) if surface is not None else None
         far.append({"centre": s[k].tolist(), "samples": int(len(idx)), "max": float(d[k]),
-                    "thickness": th if th is None or np.isfinite(th) else None})
+                    "thickness": th if th is None or np.isfinite(th) else None, "thickness_at": s[kt].tolist()})
     return {
         "nodes_to_surface_max": float(d_nodes.max()) if len(d_nodes) else 0.0,
         "surface_to_wall": {"max": float(d.max()), "p999": float(np.quantile(d, 0.999)),
