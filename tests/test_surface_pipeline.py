@@ -331,3 +331,36 @@ def test_coronary_knife_edge_lip_followed(tmpdir_str):
     back = np.sqrt(igl.point_mesh_squared_distance(s[thin], r.mesh.points, wall_triangles(r.mesh))[0]) / rr[thin]
     print(f"{thin.sum()} samples on sheets < 0.15 r thick: mesh wall max {back.max():.3g} r")
     assert back.max() <= 0.10
+
+
+def test_coronary_worst_miss_is_named_a_sharp_crest(tmpdir_str):
+    """The coronary phantom's largest miss at p = 2 (the known gap) is at the tip of a spike of
+    its coarse triangulation: the report gives the angle between the normals of the input
+    triangles meeting there, and the warning names it. Checked against the input's triangles
+    directly (pairs sharing an edge near the place, found with a dict), not the report's edge
+    table."""
+    name = "coronary-phantom"
+    r, said = run(name, 2, tmpdir_str)
+    worst = r.report["fidelity"]["far"][0]
+    ps = prepare_surface(surface_file(name))
+    V, Fw = ps.V, ps.F[ps.wall_faces]
+    x = np.array(worst["centre"])
+    reach = 0.25 * float(local_radius(r.skeleton, x[None])[0])
+    near = np.flatnonzero(np.linalg.norm(V[Fw] - x, axis=2).min(axis=1) <= 4 * reach)
+    faces_of: dict = {}
+    for f in near:
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            faces_of.setdefault(tuple(sorted((int(Fw[f, a]), int(Fw[f, b])))), []).append(f)
+    n = np.cross(V[Fw[:, 1]] - V[Fw[:, 0]], V[Fw[:, 2]] - V[Fw[:, 0]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    best = 0.0
+    for (a, b), fs in faces_of.items():
+        if len(fs) != 2:
+            continue
+        t = np.clip(np.dot(x - V[a], V[b] - V[a]) / np.dot(V[b] - V[a], V[b] - V[a]), 0, 1)
+        if np.linalg.norm(V[a] + t * (V[b] - V[a]) - x) <= reach:
+            best = max(best, float(np.degrees(np.arccos(np.clip(n[fs[0]] @ n[fs[1]], -1, 1)))))
+    print(f"worst miss {worst['max']:.3f} r; crest angle {worst['crest_angle']:.1f} deg (direct {best:.1f})")
+    assert worst["crest_angle"] == pytest.approx(best, abs=1e-6)
+    assert worst["crest_angle"] > 150  # a spike: three crest edges meeting at up to 171 deg
+    assert any("sharp crest" in m for m in said)

@@ -3,11 +3,13 @@
 Distances are in local vessel radii: the radius of the nearest skeleton point, the skeleton
 densified along its segments. Two directions are measured:
 - wall nodes -> input wall: how well the nodes were projected (should be ~1e-9);
-- input wall -> mesh wall: area-weighted random samples of the input wall (caps excluded) to the
-  mesh's wall, each wall quad split into the 2 p^2 triangles of its node lattice. This catches
-  what the blocks do not follow: a branch cut short, a fin or blade of the input finer than the
-  blocks. Samples further than `tol` are grouped into clusters (one per place), each with the
-  input's thickness there (the solid across it, outwards), so a report can say what was missed.
+- input wall -> mesh wall: area-weighted random samples of the input wall (caps excluded), and
+  its vertices, to the mesh's wall, each wall quad split into the 2 p^2 triangles of its node
+  lattice. This catches what the blocks do not follow: a branch cut short, a fin or blade of
+  the input finer than the blocks, the tip of a sharp crest. Samples further than `tol` are
+  grouped into clusters (one per place), each with the input's thickness there (the solid
+  across it, outwards) and how sharply its triangles meet there, so a report can say what was
+  missed.
 Also the mesh volume (Gauss quadrature of det J) against the capped surface's enclosed volume.
 """
 from __future__ import annotations
@@ -26,6 +28,8 @@ N_SAMPLES = 20_000     # input wall samples
 MAX_CLUSTERS = 5       # far places reported
 CLUSTER_RADII = 2.0    # far samples within this many local radii of a cluster's worst belong to it
 THIN = 0.25            # local radii: a missed place this thin (the solid across it) is named a sheet finer than the blocks
+SHARP = 60.0           # deg: a missed place whose triangles' normals turn by more (edge to edge) is named a sharp crest
+CREST_REACH = 0.25     # local radii: the input edges within this of a missed place's worst sample are looked at
 
 
 def wall_triangles(mesh: HexMesh, tag: int = 1) -> np.ndarray:
@@ -151,6 +155,33 @@ def _clusters(x: np.ndarray, d: np.ndarray, r: np.ndarray) -> list[np.ndarray]:
     return out
 
 
+def edge_angles(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Interior edges (k, 2) of the triangles (V, F) and the angle (k,) in degrees between the
+    normals of each edge's two triangles (0: flat; near 180: a knife edge or a spike)."""
+    from vesselhex.surface.clean import edge_table
+
+    F = np.asarray(F, dtype=np.int64)
+    E, he2e, count = edge_table(F)
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    order = np.argsort(he2e, kind="stable")
+    start = np.searchsorted(he2e[order], np.arange(len(E)))
+    two = np.flatnonzero(count == 2)
+    fa, fb = order[start[two]] // 3, order[start[two] + 1] // 3
+    cos = np.clip(np.einsum("ij,ij->i", n[fa], n[fb]), -1.0, 1.0)
+    return E[two], np.degrees(np.arccos(cos))
+
+
+def _crest_angle(V, E, ang, x: np.ndarray, reach: float) -> float:
+    """Largest edge angle (edge_angles) of the edges with a point within reach of x (3,)."""
+    a, b = V[E[:, 0]], V[E[:, 1]]
+    ab = b - a
+    t = np.clip(((x - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-300), 0.0, 1.0)
+    d = np.linalg.norm(a + t[:, None] * ab - x, axis=1)
+    near = d <= reach
+    return float(ang[near].max()) if near.any() else 0.0
+
+
 def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.ndarray, skeleton: Skeleton,
                   surface=None, n_samples: int = N_SAMPLES, seed: int = 0, tol: float = TOL,
                   samples: np.ndarray | None = None) -> dict:
@@ -160,8 +191,10 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     points (seed) and at its vertices; samples: (n, 3) points of the input wall to use instead.
     Returns a JSON-ready dict (distances in local radii):
     nodes_to_surface_max, surface_to_wall {max, p999, median, n_over, n}, tol, far [{centre,
-    samples, max, thickness, thickness_at}] (worst first; the solid's thickness outwards from
-    the point thickness_at, the worst sample of the place inside a triangle), volume_ratio (mesh / enclosed by (V, F))."""
+    samples, max, thickness, thickness_at, crest_angle}] (worst first; the solid's thickness
+    outwards from the point thickness_at, the worst sample of the place inside a triangle;
+    crest_angle: the largest angle, in degrees, between the normals of two input triangles
+    sharing an edge within CREST_REACH r of the worst sample), volume_ratio (mesh / enclosed by (V, F))."""
     import igl
 
     V = np.asarray(V, dtype=np.float64)
@@ -187,6 +220,7 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     d = np.sqrt(igl.point_mesh_squared_distance(s, mesh.points, wall_triangles(mesh))[0]) / r
     over = np.flatnonzero(d > tol)
     far = []
+    E, ang = edge_angles(V, Fw) if len(over) else (None, None)
     for c in _clusters(s[over], d[over], r[over]):
         idx = over[c]
         k = idx[0]
@@ -195,7 +229,8 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
         kt = idx[on_face[idx]][0] if on_face[idx].any() else k
         th = float(_thickness(surface, s[kt:kt + 1], nrm[kt:kt + 1], r[kt:kt + 1])[0]) if surface is not None else None
         far.append({"centre": s[k].tolist(), "samples": int(len(idx)), "max": float(d[k]),
-                    "thickness": th if th is None or np.isfinite(th) else None, "thickness_at": s[kt].tolist()})
+                    "thickness": th if th is None or np.isfinite(th) else None, "thickness_at": s[kt].tolist(),
+                    "crest_angle": _crest_angle(V, E, ang, s[k], CREST_REACH * r[k])})
     return {
         "nodes_to_surface_max": float(d_nodes.max()) if len(d_nodes) else 0.0,
         "surface_to_wall": {"max": float(d.max()), "p999": float(np.quantile(d, 0.999)),
@@ -229,6 +264,9 @@ def far_message(fid: dict) -> str | None:
         where = f"{c['max']:.2f} r near {np.round(c['centre'], 4).tolist()} ({c['samples']} samples"
         if c.get("thickness") is not None and c["thickness"] < THIN:
             where += f"; the input is a sheet {c['thickness']:.2f} r thick there, finer than the blocks"
+        elif c.get("crest_angle", 0.0) > SHARP:
+            where += (f"; the input has a sharp crest there, its triangles turning by "
+                      f"{c['crest_angle']:.0f} deg, sharper than the elements follow")
         parts.append(where + ")")
     return (f"the mesh wall misses the input surface by more than {fid['tol']:g} local radii at "
             f"{len(fid['far'])} place(s): " + "; ".join(parts))
