@@ -17,7 +17,7 @@ import pytest
 from conftest import data_path
 from meshfactory import tube
 from vesselhex import cli
-from vesselhex.fidelity import local_radius, sample_surface, wall_fidelity, wall_triangles
+from vesselhex.fidelity import local_radius, wall_fidelity, wall_samples, wall_triangles
 from vesselhex.io.msh import write_msh
 from vesselhex.skeleton.readers import read_skeleton, write_skeleton_json
 from vesselhex.surface import prepare_surface
@@ -172,8 +172,7 @@ def test_wall_fidelity(tmpdir_str, name, request):
     d = np.sqrt(igl.point_mesh_squared_distance(x, Vw, Fw)[0]) / local_radius(sk, x)
     # input wall sampled (area-weighted, random barycentric points, and every vertex: a sharp
     # crest's tip is one) -> distance to the mesh wall
-    s, _ = sample_surface(Vw, Fw, 20000, seed=0)
-    s = np.concatenate([s, Vw[np.unique(Fw)]])
+    s = wall_samples(Vw, Fw, 20000, seed=0)[0]
     back = np.sqrt(igl.point_mesh_squared_distance(s, mesh.points, wall_triangles(mesh))[0]) / local_radius(sk, s)
     print(f"{name}: wall nodes -> input wall max {d.max():.3g} x r; input wall -> mesh wall max {back.max():.3g}, "
           f"99.9% {np.quantile(back, 0.999):.3g}, median {np.median(back):.3g} x r")
@@ -321,10 +320,7 @@ def test_coronary_knife_edge_lip_followed(tmpdir_str):
     r, _ = run(name, 2, tmpdir_str)
     ps = prepare_surface(surface_file(name))
     Fw = ps.F[ps.wall_faces]
-    s, tri = sample_surface(ps.V, Fw, 20000, seed=0)
-    vs = np.unique(Fw)  # and the input's vertices, each on a triangle of its own
-    s = np.concatenate([s, ps.V[vs]])
-    tri = np.concatenate([tri, igl.point_mesh_squared_distance(ps.V[vs], ps.V, Fw)[1]])
+    s, tri, _ = wall_samples(ps.V, Fw, 20000, seed=0)  # random points and the input's vertices
     rr = local_radius(r.skeleton, s)
     thin = _thin_samples(ps.V, ps.F, s, ps.wall_faces[tri], rr)
     assert 3 <= thin.sum() <= 400, f"{thin.sum()} samples on the lip"

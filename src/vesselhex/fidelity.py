@@ -66,6 +66,20 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> tuple
     return a + u[:, None] * (V[F[f, 1]] - a) + v[:, None] * (V[F[f, 2]] - a), f
 
 
+def wall_samples(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The points wall_fidelity measures by default: n random ones (sample_surface), then every
+    vertex of the triangles F (a sharp crest's tip is a vertex, and random points come near one
+    rarely). Returns (points (k, 3), a triangle of each (k,), (k,) bool: a random point, inside
+    its triangle)."""
+    import igl
+
+    s, f = sample_surface(V, F, n, seed)
+    vs = np.unique(F)
+    on_face = np.arange(len(s) + len(vs)) < len(s)
+    return (np.concatenate([s, V[vs]]), np.concatenate([f, igl.point_mesh_squared_distance(V[vs], V, F)[1]]),
+            on_face)
+
+
 @njit(parallel=True, cache=True)
 def _volume_kernel(points, cells, Vm, D, w, out):  # pragma: no cover (compiled)
     """Per element: Gauss quadrature of det J by sum factorisation (i, then j, then k)."""
@@ -158,18 +172,15 @@ def _clusters(x: np.ndarray, d: np.ndarray, r: np.ndarray) -> list[np.ndarray]:
 def edge_angles(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Interior edges (k, 2) of the triangles (V, F) and the angle (k,) in degrees between the
     normals of each edge's two triangles (0: flat; near 180: a knife edge or a spike)."""
-    from vesselhex.surface.clean import edge_table
+    from vesselhex.surface.caps import face_normals
+    from vesselhex.surface.clean import edge_faces, edge_table
 
     F = np.asarray(F, dtype=np.int64)
     E, he2e, count = edge_table(F)
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    order = np.argsort(he2e, kind="stable")
-    start = np.searchsorted(he2e[order], np.arange(len(E)))
-    two = np.flatnonzero(count == 2)
-    fa, fb = order[start[two]] // 3, order[start[two] + 1] // 3
-    cos = np.clip(np.einsum("ij,ij->i", n[fa], n[fb]), -1.0, 1.0)
-    return E[two], np.degrees(np.arccos(cos))
+    n = face_normals(V, F)[0]
+    pairs = edge_faces(he2e, count)
+    cos = np.clip(np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]]), -1.0, 1.0)
+    return E[count == 2], np.degrees(np.arccos(cos))
 
 
 def _crest_angle(V, E, ang, x: np.ndarray, reach: float) -> float:
@@ -188,7 +199,7 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     """Fidelity of mesh to the capped input surface (V, F); wall_faces: (m,) face ids of the wall
     (not the caps). surface: the implicit surface the mesh was projected on (for the thickness of
     the input where it is missed; optional). The input wall is sampled at n_samples random
-    points (seed) and at its vertices; samples: (n, 3) points of the input wall to use instead.
+    points (seed) and at its vertices (wall_samples); samples: (n, 3) points of the input wall to use instead.
     Returns a JSON-ready dict (distances in local radii):
     nodes_to_surface_max, surface_to_wall {max, p999, median, n_over, n}, tol, far [{centre,
     samples, max, thickness, thickness_at, crest_angle}] (worst first; the solid's thickness
@@ -203,13 +214,7 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     xn = mesh.points[wn]
     d_nodes = np.sqrt(igl.point_mesh_squared_distance(xn, V, Fw)[0]) / local_radius(skeleton, xn)
     if samples is None:
-        # random points, and the input's own vertices: a sharp crest's tip is a vertex, and
-        # random points come near it rarely
-        s, f = sample_surface(V, Fw, n_samples, seed)
-        vs = np.unique(Fw)
-        on_face = np.arange(len(s) + len(vs)) < len(s)
-        s = np.concatenate([s, V[vs]])
-        f = np.concatenate([f, igl.point_mesh_squared_distance(V[vs], V, Fw)[1]])
+        s, f, on_face = wall_samples(V, Fw, n_samples, seed)
     else:
         s = np.asarray(samples, dtype=np.float64)
         f = igl.point_mesh_squared_distance(s, V, Fw)[1]

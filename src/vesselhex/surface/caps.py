@@ -375,10 +375,7 @@ def find_flat_caps(V: np.ndarray, F: np.ndarray) -> list[Cap]:
     Fn, A = face_normals(V, F)
     E, he2e, count = clean.edge_table(F)
     m = len(F)
-    fid = np.repeat(np.arange(m), 3)
-    order = np.argsort(he2e, kind="stable")
-    two = count[he2e[order]] == 2
-    pairs = fid[order[two]].reshape(-1, 2)
+    pairs = clean.edge_faces(he2e, count)
     cosang = np.einsum("ij,ij->i", Fn[pairs[:, 0]], Fn[pairs[:, 1]])
     link = pairs[cosang > np.cos(np.radians(CAP_MAX_ANGLE_DEG))]
     g = sp.coo_matrix((np.ones(len(link)), (link[:, 0], link[:, 1])), shape=(m, m))

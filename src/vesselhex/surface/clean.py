@@ -94,6 +94,13 @@ def edge_table(F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return E, he2e, count
 
 
+def edge_faces(he2e: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """(k, 2) the two triangles of each edge shared by exactly two, in edge order (the edges
+    E[count == 2] of edge_table's (E, he2e, count))."""
+    order = np.argsort(he2e, kind="stable")
+    return (order[count[he2e[order]] == 2] // 3).reshape(-1, 2)
+
+
 def face_components(F: np.ndarray) -> tuple[int, np.ndarray]:
     """Connected components of faces sharing a vertex: (count, label per face)."""
     m = len(F)
