@@ -230,3 +230,27 @@ def test_projection_in_cap_plane_from_beyond_a_rim_vertex_converges(name):
             assert dseg.max() < 0.01 * cap.radius
             d2, _, _ = igl.point_mesh_squared_distance(p.points, ps.V, ps.F[ps.wall_faces])
             assert np.sqrt(d2).max() < 1e-8 * cap.radius
+
+
+@pytest.mark.parametrize("tilt", [1e-4, 1e-7, 0.0])
+def test_projection_into_a_plane_the_wall_lies_in_converges(tilt):
+    """A wall face all but in the plane (a sliver of a cut surface lying in its cap's plane, tilted
+    by 1e-7 rad; a tree of 5 generations cut open by marching cubes had one): neither the
+    alternating projection (rate cos^2 of the tilt, ~1) nor the step to where the face's plane
+    meets the plane (their normals 1e-14 from parallel) moves it, so 100 steps left a rim node
+    1.6e-6 radii off the wall. The points must land on the face's line x = 0 in the plane, or,
+    for a face exactly in the plane, at their closest point of it."""
+    V = np.array([[-1.0, -1, -tilt], [1, -1, tilt], [1, 1, tilt], [-1, 1, -tilt]])
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    s = SignedDistanceSurface(V, F)
+    x = np.array([[0.3, -0.2, 0.0], [-0.3, -0.6, 0.0], [0.05, 0.7, 0.0]])  # each over its own face
+    pr = s.project(x, scale=np.ones(3), plane_normal=np.tile([0.0, 0.0, 1.0], (3, 1)), tol=1e-12)
+    assert pr.converged.all(), pr.residual
+    np.testing.assert_allclose(pr.points[:, 2], 0.0, atol=1e-15)
+    d2, _, _ = igl.point_mesh_squared_distance(pr.points, V, F)
+    assert np.sqrt(d2).max() <= 1e-12
+    if tilt:
+        np.testing.assert_allclose(pr.points[:, 0], 0.0, atol=1e-9)  # where the face crosses z = 0
+        np.testing.assert_allclose(pr.points[:, 1], x[:, 1], atol=1e-9)  # nearest on that line
+    else:
+        np.testing.assert_allclose(pr.points, x, atol=1e-15)  # already on it

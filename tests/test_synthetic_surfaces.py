@@ -29,6 +29,10 @@ CASES = {
     # at p = 1 untangling left 2 junction elements positive at their corners but folded inside
     # (gmsh's minDetJac < 0); the linear stage is now followed by the true-Jacobian one there
     "y45": lambda: S.bifurcation(45, 45, 1.0, 0.9, 0.9),
+    # a wall triangle at a rim lies all but in the cap plane (tilted by ~1e-7 rad): projecting
+    # into that plane stood still on it, and a cross-section wall point was lost; the projection
+    # now steps to where that face crosses the plane (sdf._face_plane_nearest)
+    "tree4s23": lambda: S.vessel_tree(4, seed=23),
 }
 
 
@@ -52,6 +56,7 @@ def test_synthetic_surface_meshes_valid_and_faithful(name, tmp_path, gmsh_api):
     V, F = tube_surface(sk, cut=None if name in CLOSED else 1.0)
     path = tmp_path / f"{name}.stl"
     write_stl(path, V, F)
+    V = V.astype(np.float32).astype(np.float64)  # as the file holds it (binary STL: float32)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = mesh_surface_file(path, order=1, n_el=2)
@@ -66,8 +71,13 @@ def test_synthetic_surface_meshes_valid_and_faithful(name, tmp_path, gmsh_api):
     # lie in the mesh's cap planes), every wall node on the input
     wall = np.unique(r.mesh.bfaces[r.mesh.bface_tag == 1])
     x = r.mesh.points[wall]
-    d_nodes = np.sqrt(igl.point_mesh_squared_distance(x, V, F)[0]) / local_radius(r.skeleton, x)
-    assert d_nodes.max() <= 1e-6
+    lr = local_radius(r.skeleton, x)
+    # on the surface they were projected on (the prepared one: rims flattened into their cap
+    # planes) to 1e-6 r; on the file's own triangles to 1e-5 r, the flattening of a rim that
+    # float32 rounding left 1e-6 off its plane (coordinates ~100 x r in a 4-generation tree)
+    assert (np.linalg.norm(r.surface.closest(x)[0] - x, axis=1) / lr).max() <= 1e-6
+    d_nodes = np.sqrt(igl.point_mesh_squared_distance(x, V, F)[0]) / lr
+    assert d_nodes.max() <= 1e-5
     d = np.sqrt(igl.point_mesh_squared_distance(V, r.mesh.points, wall_triangles(r.mesh))[0])
     assert (d / local_radius(r.skeleton, V)).max() <= 0.1
     assert r.report["fidelity"]["surface_to_wall"]["n_over"] == 0

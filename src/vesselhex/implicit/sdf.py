@@ -241,6 +241,14 @@ class SignedDistanceSurface:
             interior = np.abs(r1) >= 0.999 * dist
             use = (det > 1e-6) & interior & (np.linalg.norm(z - ya, axis=1) <= 0.5 * sc[active])
             ynew[use] = z[use]
+            # a face nearly parallel to the plane (a sliver of the wall lying in a cap's plane at
+            # its rim): alternating converges at rate g^2 ~ 1, so step straight to the nearest
+            # point of the face's own crossing with the plane
+            flat = np.flatnonzero(det <= 1e-6)
+            if flat.size:
+                zc, ok = _face_plane_nearest(self.V[self._wallF[i[flat]]], xa[flat], Na[flat], ya[flat], c[flat])
+                ok &= np.linalg.norm(zc - ya[flat], axis=1) <= 0.5 * sc[active[flat]]
+                ynew[flat[ok]] = zc[ok]
             res[active] = np.linalg.norm(ynew - c, axis=1)
             step = np.linalg.norm(ynew - ya, axis=1)
             y[active] = ynew
@@ -253,3 +261,39 @@ class SignedDistanceSurface:
             res[active] = np.linalg.norm(y[active] - c, axis=1)
         conv = res <= tol * sc
         return Projection(points=y, converged=conv, residual=res)
+
+
+def _face_plane_nearest(T: np.ndarray, x0: np.ndarray, N: np.ndarray, y: np.ndarray, c: np.ndarray,
+                        eps: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest point to y (k, 3) of where each triangle T (k, 3, 3) meets the plane through x0
+    (k, 3) with unit normal N (k, 3): the segment between its edges' crossings (vertices within
+    eps x the triangle's size of the plane count as on it), or, for a triangle in the plane,
+    c (k, 3), y's closest point on it. Returns (points (k, 3), found (k,)); found is False where
+    the triangle does not reach the plane."""
+    s = np.einsum("kvj,kj->kv", T - x0[:, None, :], N)
+    size = np.linalg.norm(T[:, 1] - T[:, 0], axis=1) + np.linalg.norm(T[:, 2] - T[:, 0], axis=1)
+    s = np.where(np.abs(s) <= eps * size[:, None], 0.0, s)
+    cand = np.full((len(T), 6, 3), np.nan)
+    for k, (a, b) in enumerate(((0, 1), (1, 2), (2, 0))):
+        sa, sb = s[:, a], s[:, b]
+        cross = sa * sb < 0
+        t = np.where(cross, sa / np.where(cross, sa - sb, 1.0), 0.0)
+        cand[cross, k] = (T[:, a] + t[:, None] * (T[:, b] - T[:, a]))[cross]
+        on = s[:, a] == 0
+        cand[on, 3 + a] = T[on, a]
+    have = ~np.isnan(cand[..., 0])
+    found = have.any(axis=1)
+    # the crossing is a segment: its two ends are the pair of candidates farthest apart
+    diff = np.linalg.norm(cand[:, :, None, :] - cand[:, None, :, :], axis=3)
+    diff = np.where(np.isnan(diff), -1.0, diff)
+    flat = diff.reshape(len(T), -1).argmax(axis=1)
+    i0, i1 = np.divmod(flat, 6)
+    rows = np.arange(len(T))
+    P, Q = cand[rows, i0], cand[rows, i1]
+    PQ = Q - P
+    u = np.clip(np.einsum("kj,kj->k", y - P, PQ) / np.maximum(np.einsum("kj,kj->k", PQ, PQ), 1e-300), 0.0, 1.0)
+    out = np.where((s == 0).all(axis=1)[:, None], c, P + u[:, None] * PQ)
+    out = out - np.einsum("kj,kj->k", out - x0, N)[:, None] * N  # exactly in the plane
+    found &= np.all(np.isfinite(out), axis=1)
+    return np.where(found[:, None], out, y), found
+
