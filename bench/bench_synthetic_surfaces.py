@@ -7,6 +7,8 @@ Jacobian min, elements with a non-positive Jacobian or not proven valid, fidelit
 mesh wall, local radii), volume ratio, time. Failures print the error line.
 
 Run: .venv/bin/python bench/bench_synthetic_surfaces.py [--order 1] [--n-el 2] [--closed] [--only NAME]
+     [--unseen SEED]   (instead of the fixed cases: 8 random bifurcations drawn from SEED and 6 random
+                        trees of 3-5 generations, vessels the code was not developed on)
 """
 from __future__ import annotations
 
@@ -33,25 +35,46 @@ CASES = {
 }
 
 
+def unseen_cases(seed: int) -> dict:
+    """8 bifurcations with random angles (5-95 deg), radius ratios (0.35-1) and out-of-plane
+    angles (0, 20 or 60 deg), and 6 vessel trees of 3-5 generations with seeds drawn from seed."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    cases = {}
+    for i in range(8):
+        a1, a2 = rng.uniform(5, 95, 2)
+        r1, r2 = rng.uniform(0.35, 1.0, 2)
+        oop = float(rng.choice([0.0, 0.0, 20.0, 60.0]))
+        cases[f"bif{i}"] = lambda a1=a1, a2=a2, r1=r1, r2=r2, oop=oop: S.bifurcation(a1, a2, 1.0, r1, r2, out_of_plane=oop)
+    for g, sd in zip((3, 3, 4, 4, 5, 5), rng.integers(0, 1000, 6)):
+        cases[f"tree{g}s{sd}"] = lambda g=g, sd=int(sd): S.vessel_tree(g, seed=sd)
+    return cases
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--order", type=int, default=1)
     ap.add_argument("--n-el", type=int, default=2)
     ap.add_argument("--closed", action="store_true", help="keep the rounded ends closed (no rims)")
     ap.add_argument("--only", default=None)
+    ap.add_argument("--unseen", type=int, default=None, metavar="SEED")
     a = ap.parse_args()
+    cases = CASES if a.unseen is None else unseen_cases(a.unseen)
     from vesselhex.surface_pipeline import mesh_surface_file
     from vesselhex.synth.dissection import write_stl
     from vesselhex.synth.surfaces import tube_surface
 
     print(f"surface path on synthetic vessels, p={a.order} n_el={a.n_el}, ends {'closed' if a.closed else 'cut open'}")
+    if a.unseen is not None:
+        print(f"unseen cases from seed {a.unseen}")
     print(f"{'case':9s} {'tri':>7s} {'ends':>5s} {'junc':>5s} {'blocks':>6s} {'SJ min':>7s} {'bad':>4s} "
           f"{'fid max':>8s} {'>0.1r':>6s} {'volume':>7s} {'time':>6s}")
     ok = 0
-    names = [a.only] if a.only else list(CASES)
+    names = [a.only] if a.only else list(cases)
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
-            sk = CASES[name]()
+            sk = cases[name]()
             V, F = tube_surface(sk, cut=None if a.closed else 1.0)
             path = Path(tmp) / f"{name}.stl"
             write_stl(path, V, F)

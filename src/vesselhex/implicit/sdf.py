@@ -18,7 +18,7 @@ from __future__ import annotations
 import igl
 import numpy as np
 
-from vesselhex.implicit.base import Projection
+from vesselhex.implicit.base import ON_SURFACE, Projection
 from vesselhex.surface.clean import edge_table
 
 _BARY_EPS = 1e-9  # barycentric coordinate below which the closest point is on an edge / vertex
@@ -241,14 +241,6 @@ class SignedDistanceSurface:
             interior = np.abs(r1) >= 0.999 * dist
             use = (det > 1e-6) & interior & (np.linalg.norm(z - ya, axis=1) <= 0.5 * sc[active])
             ynew[use] = z[use]
-            # a face nearly parallel to the plane (a sliver of the wall lying in a cap's plane at
-            # its rim): alternating converges at rate g^2 ~ 1, so step straight to the nearest
-            # point of the face's own crossing with the plane
-            flat = np.flatnonzero(det <= 1e-6)
-            if flat.size:
-                zc, ok = _face_plane_nearest(self.V[self._wallF[i[flat]]], xa[flat], Na[flat], ya[flat], c[flat])
-                ok &= np.linalg.norm(zc - ya[flat], axis=1) <= 0.5 * sc[active[flat]]
-                ynew[flat[ok]] = zc[ok]
             res[active] = np.linalg.norm(ynew - c, axis=1)
             step = np.linalg.norm(ynew - ya, axis=1)
             y[active] = ynew
@@ -257,8 +249,24 @@ class SignedDistanceSurface:
             if len(active) == 0:
                 break
         if len(active):
-            c, _ = self._closest(y[active], self._wall_tree, self._wallF)
+            c, i = self._closest(y[active], self._wall_tree, self._wallF)
             res[active] = np.linalg.norm(y[active] - c, axis=1)
+            # still off the wall (> ON_SURFACE) on a face all but parallel to the plane (a sliver of
+            # a cut surface lying in its cap's plane): alternating stands still there (rate g^2 ~ 1),
+            # so, as a last resort, step to the nearest point of that face's crossing with the plane
+            for _ in range(3):
+                g = np.einsum("ij,ij->i", wall_normals[i], N[active])
+                flat = np.flatnonzero((1.0 - g * g <= 1e-6) & (res[active] > ON_SURFACE * sc[active]))
+                if not flat.size:
+                    break
+                a = active[flat]
+                z, ok = _face_plane_nearest(self.V[self._wallF[i[flat]]], x[a], N[a], y[a], c[flat])
+                a = a[ok]
+                if not a.size:
+                    break
+                y[a] = z[ok]
+                c, i = self._closest(y[active], self._wall_tree, self._wallF)
+                res[active] = np.linalg.norm(y[active] - c, axis=1)
         conv = res <= tol * sc
         return Projection(points=y, converged=conv, residual=res)
 
