@@ -232,19 +232,22 @@ def test_projection_in_cap_plane_from_beyond_a_rim_vertex_converges(name):
             assert np.sqrt(d2).max() < 1e-8 * cap.radius
 
 
+@pytest.mark.parametrize("tol", [1e-12, 1e-9])
 @pytest.mark.parametrize("tilt", [1e-4, 1e-5, 0.0])
-def test_projection_into_a_plane_the_wall_lies_in_converges(tilt):
+def test_projection_into_a_plane_the_wall_lies_in_converges(tilt, tol):
     """A wall face all but in the plane (a sliver of a cut surface lying in its cap's plane; a
     tree of 5 generations cut open by marching cubes had one tilted by ~1e-6): neither the
     alternating projection (rate cos^2 of the tilt, ~1) nor the step to where the face's plane
     meets the plane (their normals 1e-10 from parallel) moves a point, so 100 steps left a rim
-    node 1.6e-6 radii off the wall, more than implicit.base.ON_SURFACE. The points must land on
-    the face's line x = 0 in the plane, or, for a face exactly in the plane, stay."""
+    node 1.6e-6 radii off the wall, more than implicit.base.ON_SURFACE. With tol = 1e-9 the
+    points stand still (steps < 0.1 tol) rather than run out of iterations (vessel_tree(5,
+    seed=41): a cap section's wall point lost). The points must land on the face's line x = 0
+    in the plane, or, for a face exactly in the plane, stay."""
     V = np.array([[-1.0, -1, -tilt], [1, -1, tilt], [1, 1, tilt], [-1, 1, -tilt]])
     F = np.array([[0, 1, 2], [0, 2, 3]])
     s = SignedDistanceSurface(V, F)
     x = np.array([[0.3, -0.2, 0.0], [-0.3, -0.6, 0.0], [-0.2, 0.7, 0.0]])  # over both faces, >= 2e-6 off
-    pr = s.project(x, scale=np.ones(3), plane_normal=np.tile([0.0, 0.0, 1.0], (3, 1)), tol=1e-12)
+    pr = s.project(x, scale=np.ones(3), plane_normal=np.tile([0.0, 0.0, 1.0], (3, 1)), tol=tol)
     assert pr.converged.all(), pr.residual
     np.testing.assert_allclose(pr.points[:, 2], 0.0, atol=1e-15)
     d2, _, _ = igl.point_mesh_squared_distance(pr.points, V, F)

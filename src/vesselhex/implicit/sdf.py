@@ -249,24 +249,30 @@ class SignedDistanceSurface:
             if len(active) == 0:
                 break
         if len(active):
-            c, i = self._closest(y[active], self._wall_tree, self._wallF)
+            c, _ = self._closest(y[active], self._wall_tree, self._wallF)
             res[active] = np.linalg.norm(y[active] - c, axis=1)
-            # still off the wall (> ON_SURFACE) on a face all but parallel to the plane (a sliver of
-            # a cut surface lying in its cap's plane): alternating stands still there (rate g^2 ~ 1),
-            # so, as a last resort, step to the nearest point of that face's crossing with the plane
-            for _ in range(3):
-                g = np.einsum("ij,ij->i", wall_normals[i], N[active])
-                flat = np.flatnonzero((1.0 - g * g <= 1e-6) & (res[active] > ON_SURFACE * sc[active]))
-                if not flat.size:
-                    break
-                a = active[flat]
-                z, ok = _face_plane_nearest(self.V[self._wallF[i[flat]]], x[a], N[a], y[a], c[flat])
-                a = a[ok]
-                if not a.size:
-                    break
-                y[a] = z[ok]
-                c, i = self._closest(y[active], self._wall_tree, self._wallF)
-                res[active] = np.linalg.norm(y[active] - c, axis=1)
+        # still off the wall (> ON_SURFACE), at the iteration limit or standing still, on a face
+        # all but parallel to the plane (a sliver of a cut surface lying in its cap's plane):
+        # alternating does not move there (rate g^2 ~ 1), so, as a last resort, step to the
+        # nearest point of that face's crossing with the plane
+        left = np.flatnonzero(res > ON_SURFACE * sc)
+        for _ in range(3):
+            if not left.size:
+                break
+            c, i = self._closest(y[left], self._wall_tree, self._wallF)
+            res[left] = np.linalg.norm(y[left] - c, axis=1)
+            g = np.einsum("ij,ij->i", wall_normals[i], N[left])
+            flat = np.flatnonzero((1.0 - g * g <= 1e-6) & (res[left] > ON_SURFACE * sc[left]))
+            if not flat.size:
+                break
+            a = left[flat]
+            z, ok = _face_plane_nearest(self.V[self._wallF[i[flat]]], x[a], N[a], y[a], c[flat])
+            if not ok.any():
+                break
+            y[a[ok]] = z[ok]
+        if left.size:
+            c, _ = self._closest(y[left], self._wall_tree, self._wallF)
+            res[left] = np.linalg.norm(y[left] - c, axis=1)
         conv = res <= tol * sc
         return Projection(points=y, converged=conv, residual=res)
 
