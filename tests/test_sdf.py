@@ -257,3 +257,17 @@ def test_projection_into_a_plane_the_wall_lies_in_converges(tilt, tol):
         np.testing.assert_allclose(pr.points[:, 1], x[:, 1], atol=1e-9)  # nearest on that line
     else:
         np.testing.assert_allclose(pr.points, x, atol=1e-15)  # already on it
+
+
+def test_projection_into_a_cap_plane_the_wall_only_runs_beside_lands_on_the_rim():
+    """A flap of wall parallel to a cap's plane, 2e-6 inside it, next to the rim (vessel_tree(5,
+    seed=41): a cap section's wall point stood still 1.65e-6 r off such a face, which never
+    reaches the plane). The only wall in that plane is the rim: the point must land on it."""
+    h, dx = 2e-6, 1e-3
+    V = np.array([[0.0, 0, -h], [1, 0, -h], [1, 1, -h], [0, 1, -h], [1 + dx, 0, 0], [1 + dx, 1, 0]])
+    F = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])
+    s = SignedDistanceSurface(V, F)
+    x = np.array([[0.9, 0.5, 0.0], [0.95, 0.2, 0.0]])
+    pr = s.project(x, scale=np.ones(2), plane_normal=np.tile([0.0, 0.0, 1.0], (2, 1)))
+    assert pr.converged.all(), pr.residual
+    np.testing.assert_allclose(pr.points, [[1 + dx, 0.5, 0.0], [1 + dx, 0.2, 0.0]], atol=1e-12)

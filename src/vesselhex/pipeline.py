@@ -186,8 +186,13 @@ def build_and_mesh(skeleton, surface, order, n_el, block_options=None, progress=
         nonlocal last_error
         if k not in built:
             try:
+                o = variants[k]
+                if k and built.get(0) is not None and built[0].push_out:
+                    # the first variant's sections moved out where its junctions folded: start there
+                    # (most variants build the same junctions, and would find the same again)
+                    o = dataclasses.replace(o, push_out=built[0].push_out)
                 with timer("blocks"):
-                    blocks = build_blocks(skeleton, surface, variants[k], terminal_planes=terminal_planes)
+                    blocks = build_blocks(skeleton, surface, o, terminal_planes=terminal_planes)
             except MeshingError as exc:
                 last_error = last_error or exc  # report the failure of the requested options
                 built[k] = None

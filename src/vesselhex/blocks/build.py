@@ -67,6 +67,9 @@ class BlockOptions:
                  (-(n_junctions + 1 + i)).
     inlet:       skeleton point id of the inlet terminal (default: the terminal of largest radius,
                  or the one named "inlet" in the skeleton).
+    push_out:    ((x, y, z, a), ...): the junction centred within half its radius of (x, y, z) has
+                 its branches' first sections a x their radius further out (build_blocks sets
+                 these itself where a junction's blocks fold).
     """
 
     spacing: float = 2.0
@@ -83,6 +86,7 @@ class BlockOptions:
     side_depth: float = 1.2
     attach: float = 0.75
     inlet: int | None = None
+    push_out: tuple = ()
 
     def check(self) -> None:
         if not self.spacing > 0.05:
@@ -94,6 +98,9 @@ class BlockOptions:
         near = np.asarray(self.four_layers_near, dtype=float)
         if near.size and (near.ndim != 2 or near.shape[1] != 3 or not np.all(np.isfinite(near))):
             raise OptionError("four_layers_near must be a list of (x, y, z) points")
+        push = np.asarray(self.push_out, dtype=float)
+        if push.size and (push.ndim != 2 or push.shape[1] != 4 or not np.all(np.isfinite(push)) or np.any(push[:, 3] < 0)):
+            raise OptionError("push_out must be a list of (x, y, z, radii >= 0)")
 
 
 NEAR_RADII = 3.0  # BlockOptions.four_layers_near: a point this far (x the junction's radius) or closer
@@ -465,9 +472,64 @@ def build_blocks(skeleton: Skeleton, surface, options: BlockOptions | None = Non
                 raise
             break  # an attachment could not be laid out: none at all
         if isinstance(result, BlockStructure):
-            return result
+            return _warn_folds(_push_folded_junctions(skeleton, surface, opt, terminal_planes, frozenset(exclude),
+                                                      result))
         exclude |= result
-    return _build_blocks(skeleton, surface, replace(opt, attach=0.0), terminal_planes, frozenset())
+    return _warn_folds(_build_blocks(skeleton, surface, replace(opt, attach=0.0), terminal_planes, frozenset()))
+
+
+def _warn_folds(blocks: BlockStructure) -> BlockStructure:
+    """Warn of blocks with a non-positive corner Jacobian (the mesh check downstream decides)."""
+    J = corner_jacobians(blocks.vertices, blocks.hexes)
+    bad = np.flatnonzero(np.any(J <= 0, axis=1))
+    if len(bad):
+        V, H = blocks.vertices, blocks.hexes
+        warnings.warn(f"{len(bad)} block(s) with a non-positive corner Jacobian (first: block {int(bad[0])} "
+                      f"near {np.round(V[H[bad[0]]].mean(axis=0), 3).tolist()})", stacklevel=3)
+    return blocks
+
+
+PUSH_STEP = 0.25  # branch radii: a folded junction's first sections move this much further out per round
+PUSH_ROUNDS = 3
+PUSH_MAX_BLOCKS = 20_000  # larger structures are not rebuilt for it (a rebuild per round): their
+# few folded junctions are left to the variants and the untangling
+
+
+def _folded_junctions(blocks: BlockStructure) -> tuple[np.ndarray, int]:
+    """(ids j of junctions with a block folded at a corner, number of folded blocks in all)."""
+    folded = corner_jacobians(blocks.vertices, blocks.hexes).min(axis=1) <= 0
+    nj = len(blocks.junction_centres)
+    jb = -blocks.block_branch[folded].astype(np.int64) - 1
+    return np.unique(jb[(jb >= 0) & (jb < nj)]), int(folded.sum())
+
+
+def _push_folded_junctions(skeleton, surface, opt: BlockOptions, terminal_planes, exclude: frozenset,
+                           blocks: BlockStructure) -> BlockStructure:
+    """Where a junction's blocks fold at a corner (its branches' first sections too close to it
+    for the half-tubes between them, e.g. behind the carina), build again with those sections
+    further out (BlockOptions.push_out, PUSH_STEP radii per round, at most PUSH_ROUNDS); a
+    rebuild is kept only while it has fewer folded blocks."""
+    if blocks.n_blocks > PUSH_MAX_BLOCKS:
+        return blocks
+    push = {tuple(p[:3]): p[3] for p in np.asarray(opt.push_out, dtype=float).reshape(-1, 4)}
+    for _ in range(PUSH_ROUNDS):
+        js, n_folded = _folded_junctions(blocks)
+        if not js.size:
+            break
+        for j in js:
+            key = tuple(float(c) for c in blocks.junction_centres[j])
+            push[key] = push.get(key, 0.0) + PUSH_STEP
+        trial = replace(opt, push_out=tuple((*k, a) for k, a in push.items()))
+        try:
+            with warnings.catch_warnings():  # the same as the first build's, or about what is not kept
+                warnings.simplefilter("ignore")
+                again = _build_blocks(skeleton, surface, trial, terminal_planes, exclude)
+        except MeshingError:
+            break
+        if not isinstance(again, BlockStructure) or _folded_junctions(again)[1] >= n_folded:
+            break
+        blocks = again
+    return blocks
 
 
 def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_planes, exclude: frozenset):
@@ -508,6 +570,7 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
 
     # --- clearance: distance from each junction to its branches' first sections
     clear = _junction_clearances(surface, lines, paths, jinfo, deg, opt)
+    _apply_push_out(clear, opt.push_out, jinfo, lines, paths, deg, R)
     chain_atts = SB.flare_clearances(atts, clear)
     shared = _shared_positions(surface, lines, clear, opt)
 
@@ -669,7 +732,30 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
     assert len(terms) == len(cap_sections)
     return BlockStructure(vertices=V, hexes=H, face_tags=face_tags, vertex_scale=np.concatenate(scale),
                           block_branch=hb, cap_centre=cap_centre, cap_normal=cap_normal,
-                          cap_radius=cap_radius, cap_names=names)
+                          cap_radius=cap_radius, cap_names=names,
+                          junction_centres=np.array([info["X"] for info in jinfo]).reshape(-1, 3),
+                          push_out=tuple(tuple(float(v) for v in p) for p in opt.push_out))
+
+
+def _apply_push_out(clear: dict, push_out, jinfo, lines, paths, deg, R) -> None:
+    """BlockOptions.push_out: move the first sections of the junctions named there further out,
+    in place (clear: (branch, end) -> distance), no further than _junction_clearances' limit."""
+    push = np.asarray(push_out, dtype=float).reshape(-1, 4)
+    if not len(push):
+        return
+    for info in jinfo:
+        dist = np.linalg.norm(push[:, :3] - info["X"], axis=1)
+        k = int(np.argmin(dist))
+        if dist[k] > 0.5 * float(R[info["point"]]) or push[k, 3] <= 0:
+            continue
+        for b, end in info["branch_end"].values():
+            if (b, end) not in clear:
+                continue
+            pl = lines[b]
+            other = paths[b][-1] if end == 0 else paths[b][0]
+            tmax = (0.5 if deg[other] >= 3 else 0.9) * pl.length
+            r = float(pl.r[0] if end == 0 else pl.r[-1])
+            clear[(b, end)] = min(clear[(b, end)] + push[k, 3] * r, max(tmax, clear[(b, end)]))
 
 
 def _cap_names(sk: Skeleton, term_points: list[int], inlet: int | None) -> list[str]:
@@ -1221,14 +1307,9 @@ def _junction_blocks(surface, info, end_section, sec_v, sec_vid, sec_nrm, sec_e1
 
 
 def _orient(V: np.ndarray, H: np.ndarray) -> np.ndarray:
-    """Flip blocks whose corner Jacobians are all negative; report blocks that are not valid."""
+    """Flip blocks whose corner Jacobians are all negative (build_blocks reports those not valid)."""
     J = corner_jacobians(V, H)
     flip = np.all(J < 0, axis=1)
     H = H.copy()
     H[flip] = H[flip][:, [4, 5, 6, 7, 0, 1, 2, 3]]
-    J = corner_jacobians(V, H)
-    bad = np.flatnonzero(np.any(J <= 0, axis=1))
-    if len(bad):
-        warnings.warn(f"{len(bad)} block(s) with a non-positive corner Jacobian (first: block {int(bad[0])} "
-                      f"near {np.round(V[H[bad[0]]].mean(axis=0), 3).tolist()})", stacklevel=3)
     return H

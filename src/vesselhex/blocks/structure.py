@@ -52,6 +52,8 @@ class BlockStructure:
     cap_centre, cap_normal: (nc, 3) terminal cap planes (normal pointing out of the vessel).
     cap_radius:   (nc,)
     cap_names:    nc names ("inlet", "outlet_1", ...).
+    junction_centres: (nj, 3) centre of each junction j, whose blocks have block_branch -(j + 1).
+    push_out:     the BlockOptions.push_out it was built with (with build_blocks' own, for folds).
     """
 
     vertices: np.ndarray
@@ -63,6 +65,8 @@ class BlockStructure:
     cap_normal: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     cap_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cap_names: list = field(default_factory=list)
+    junction_centres: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    push_out: tuple = ()
 
     @property
     def n_blocks(self) -> int:

@@ -166,6 +166,31 @@ class SignedDistanceSurface:
             I[s : s + len(xc)] = i
         return C, I
 
+    def _onto_rim(self, y: np.ndarray, x0: np.ndarray, N: np.ndarray, on: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest point to each y (k, 3) on the wall's boundary edges (its rims) that lie in the
+        plane through x0 (k, 3) with unit normal N (k, 3), both ends within on (k,) of it (a cap's
+        plane: rims are flattened into theirs). Returns (points (k, 3), found (k,))."""
+        if "_rim_edges" not in self.__dict__:
+            E, _, count = edge_table(self._wallF)
+            self._rim_edges = E[count == 1]
+        E = self._rim_edges
+        out, found = y.copy(), np.zeros(len(y), dtype=bool)
+        if not len(E):
+            return out, found
+        A, B = self.V[E[:, 0]], self.V[E[:, 1]]
+        AB = B - A
+        for k in range(len(y)):  # few points: those the iterations left off the wall
+            inplane = (np.abs((A - x0[k]) @ N[k]) <= on[k]) & (np.abs((B - x0[k]) @ N[k]) <= on[k])
+            if not inplane.any():
+                continue
+            a, ab = A[inplane], AB[inplane]
+            t = np.clip(((y[k] - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-300), 0.0, 1.0)
+            q = a + t[:, None] * ab
+            j = int(np.argmin(np.linalg.norm(q - y[k], axis=1)))
+            out[k] = q[j] - ((q[j] - x0[k]) @ N[k]) * N[k]
+            found[k] = True
+        return out, found
+
     def _closest_wall(self, x) -> tuple[np.ndarray, np.ndarray]:
         C, I = self._closest(x, self._wall_tree, self._wallF)
         return C, (I if self._wall_ids is None else self._wall_ids[I])
@@ -253,9 +278,18 @@ class SignedDistanceSurface:
             res[active] = np.linalg.norm(y[active] - c, axis=1)
         # still off the wall (> ON_SURFACE), at the iteration limit or standing still, on a face
         # all but parallel to the plane (a sliver of a cut surface lying in its cap's plane):
-        # alternating does not move there (rate g^2 ~ 1), so, as a last resort, step to the
-        # nearest point of that face's crossing with the plane
+        # alternating does not move there (rate g^2 ~ 1). As a last resort, in a cap's plane the
+        # point goes onto the cap's rim, which lies in it; in other planes, to the nearest point
+        # of that face's crossing with the plane
         left = np.flatnonzero(res > ON_SURFACE * sc)
+        if left.size:
+            z, ok = self._onto_rim(y[left], x[left], N[left], ON_SURFACE * sc[left])
+            on_rim = left[ok]
+            y[on_rim] = z[ok]
+            if on_rim.size:
+                c, _ = self._closest(y[on_rim], self._wall_tree, self._wallF)
+                res[on_rim] = np.linalg.norm(y[on_rim] - c, axis=1)
+            left = left[~ok]
         for _ in range(3):
             if not left.size:
                 break
