@@ -4,7 +4,8 @@
 
 Per surface: triangles, open ends found / expected, junctions found / expected, blocks, scaled
 Jacobian min, elements with a non-positive Jacobian or not proven valid, fidelity (input wall to
-mesh wall, local radii), volume ratio, time. Failures print the error line.
+mesh wall, local radii; "off": the wall nodes' largest distance to the input, local radii, above
+1e-6 only where untangling released nodes), volume ratio, time. Failures print the error line.
 
 Run: .venv/bin/python bench/bench_synthetic_surfaces.py [--order 1] [--n-el 2] [--closed] [--only NAME]
      [--unseen SEED]   (instead of the fixed cases: 8 random bifurcations drawn from SEED and 6 random
@@ -69,7 +70,7 @@ def main() -> None:
     if a.unseen is not None:
         print(f"unseen cases from seed {a.unseen}")
     print(f"{'case':9s} {'tri':>7s} {'ends':>5s} {'junc':>5s} {'blocks':>6s} {'SJ min':>7s} {'bad':>4s} "
-          f"{'fid max':>8s} {'>0.1r':>6s} {'volume':>7s} {'time':>6s}")
+          f"{'fid max':>8s} {'>0.1r':>6s} {'off':>8s} {'volume':>7s} {'time':>6s}")
     ok = 0
     names = [a.only] if a.only else list(cases)
     with tempfile.TemporaryDirectory() as tmp:
@@ -91,12 +92,15 @@ def main() -> None:
             bad = max(sj["n_invalid"], rep["det_jacobian_bound"]["n_not_positive"])
             ends = f"{len(r.caps)}/{len(sk.terminals())}"
             junc = f"{len(r.skeleton.junctions())}/{len(sk.junctions())}"
-            good = (bad == 0 and len(r.caps) == len(sk.terminals()) and fid["surface_to_wall"]["n_over"] == 0)
+            good = (bad == 0 and len(r.caps) == len(sk.terminals()) and fid["surface_to_wall"]["n_over"] == 0
+                    and fid["nodes_to_surface_max"] <= 1e-6)
             ok += good
             print(f"{name:9s} {len(F):7d} {ends:>5s} {junc:>5s} {r.blocks.n_blocks:6d} {sj['min']:7.3f} {bad:4d} "
                   f"{fid['surface_to_wall']['max']:8.3f} {fid['surface_to_wall']['n_over']:6d} "
+                  f"{fid['nodes_to_surface_max']:8.1e} "
                   f"{fid['volume_ratio']:7.4f} {time.perf_counter() - t0:5.1f}s")
-    print(f"{ok} of {len(names)}: all ends found, every element valid, every input sample within 0.1 r")
+    print(f"{ok} of {len(names)}: all ends found, every element valid, every wall node on the input, every input sample "
+          "within 0.1 r")
 
 
 if __name__ == "__main__":
