@@ -31,7 +31,7 @@ CASES = {
     "y45": lambda: S.bifurcation(45, 45, 1.0, 0.9, 0.9),
     # a wall triangle at a rim lies all but in the cap plane (tilted by ~1e-7 rad): projecting
     # into that plane stood still on it, and a cross-section wall point was lost; the projection
-    # now steps to where that face crosses the plane (sdf._face_plane_nearest)
+    # now has a last resort there (onto the rim, or where that face crosses the plane)
     "tree4s23": lambda: S.vessel_tree(4, seed=23),
 }
 

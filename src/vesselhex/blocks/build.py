@@ -737,6 +737,14 @@ def _build_blocks(skeleton: Skeleton, surface, opt: BlockOptions, terminal_plane
                           push_out=tuple(tuple(float(v) for v in p) for p in opt.push_out))
 
 
+def _reach_limit(lines, paths, deg, b: int, end: int) -> float:
+    """Farthest a junction's first section goes along branch b from its end `end` (0 or 1):
+    half the branch where its other end is a junction too (that one needs the other half), else
+    0.9 of it."""
+    other = paths[b][-1] if end == 0 else paths[b][0]
+    return (0.5 if deg[other] >= 3 else 0.9) * lines[b].length
+
+
 def _apply_push_out(clear: dict, push_out, jinfo, lines, paths, deg, R) -> None:
     """BlockOptions.push_out: move the first sections of the junctions named there further out,
     in place (clear: (branch, end) -> distance), no further than _junction_clearances' limit."""
@@ -752,9 +760,8 @@ def _apply_push_out(clear: dict, push_out, jinfo, lines, paths, deg, R) -> None:
             if (b, end) not in clear:
                 continue
             pl = lines[b]
-            other = paths[b][-1] if end == 0 else paths[b][0]
-            tmax = (0.5 if deg[other] >= 3 else 0.9) * pl.length
             r = float(pl.r[0] if end == 0 else pl.r[-1])
+            tmax = _reach_limit(lines, paths, deg, b, end)
             clear[(b, end)] = min(clear[(b, end)] + push[k, 3] * r, max(tmax, clear[(b, end)]))
 
 
@@ -950,8 +957,7 @@ def _junction_clearances(surface, lines, paths, jinfo, deg, opt):
                 geo = max(geo, min(g, r_j) if cos < 0 else g)
             if slot in info.get("side_slots", ()):  # centred inside the parent, near its wall
                 geo = (opt.side_depth + 0.5) * r_i
-            other_end = paths[b][-1] if end == 0 else paths[b][0]
-            tmax = (0.5 if deg[other_end] >= 3 else 0.9) * pl.length
+            tmax = _reach_limit(lines, paths, deg, b, end)
             inside = info.get("inside", {}).get(slot, 0.0)
             if inside > 0:
                 tmax = max(tmax, min(0.9 * pl.length, inside + 3 * r_i))
@@ -1024,8 +1030,7 @@ def _separate_footprints(D, lines, paths, jinfo, deg, opt, surface=None, kappa: 
     directed: where only one quad of a half-tube is not convex, its own branch is pushed (before
     the other, only if that one cannot move); else (False) the branch of the wider footprint first."""
     def tmax_of(b, end):
-        other = paths[b][-1] if end == 0 else paths[b][0]
-        return (0.5 if deg[other] >= 3 else 0.9) * lines[b].length
+        return _reach_limit(lines, paths, deg, b, end)
 
     def effective(b, end):
         pl = lines[b]
