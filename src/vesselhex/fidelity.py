@@ -80,6 +80,35 @@ def wall_samples(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> tuple[n
             on_face)
 
 
+
+def crest_samples(V: np.ndarray, F: np.ndarray, skeleton: Skeleton, angle: float = 30.0,
+                  spacing: float = 0.05) -> np.ndarray:
+    """(k, 3) points on a lattice over every triangle of F touching an edge whose two triangles'
+    normals turn by more than `angle` degrees (edge_angles): a crest, where the mesh wall can cut
+    across the input between random samples. The lattice's spacing is at most `spacing` local
+    radii (local_radius at the triangle's centroid)."""
+    F = np.asarray(F, dtype=np.int64)
+    E, ang = edge_angles(V, F)
+    sharp = E[ang > angle]
+    if not len(sharp):
+        return np.zeros((0, 3))
+    key = lambda a, b: np.minimum(a, b) * (len(V) + 1) + np.maximum(a, b)  # noqa: E731
+    fe = np.stack([key(F[:, 0], F[:, 1]), key(F[:, 1], F[:, 2]), key(F[:, 2], F[:, 0])], 1)
+    tri = np.flatnonzero(np.isin(fe, key(sharp[:, 0], sharp[:, 1])).any(axis=1))
+    P = V[F[tri]]
+    r = local_radius(skeleton, P.mean(axis=1))
+    L = np.linalg.norm(P - np.roll(P, 1, axis=1), axis=2).max(axis=1)
+    n = np.clip(np.ceil(L / (spacing * r)), 1, 200).astype(np.int64)
+    out = []
+    for m in np.unique(n):
+        i, j = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
+        keep = i + j <= m
+        u, v = i[keep] / m, j[keep] / m
+        Pm = P[n == m]
+        out.append((Pm[:, None, 0] + u[None, :, None] * (Pm[:, None, 1] - Pm[:, None, 0])
+                    + v[None, :, None] * (Pm[:, None, 2] - Pm[:, None, 0])).reshape(-1, 3))
+    return np.concatenate(out)
+
 @njit(parallel=True, cache=True)
 def _volume_kernel(points, cells, Vm, D, w, out):  # pragma: no cover (compiled)
     """Per element: Gauss quadrature of det J by sum factorisation (i, then j, then k)."""
