@@ -114,11 +114,12 @@ def test_mesh_volume_equals_gmsh_gauss_integration(tube, gmsh_api, tmp_path):
 def test_the_coronary_fin_is_reported_with_its_thickness():
     """A miss at a fin finer than the blocks: the coronary phantom's knife-edge lip (0.085 r
     thick) meshed with the half-tube junction (attach=0; the default flared attachment follows
-    it): reported as a far place, its thickness equal to igl's signed distance along the normal."""
+    it), wall nodes left where they were projected (capture=False): reported as a far place, its
+    thickness equal to igl's signed distance along the normal."""
     path = data_path("surfaces", "coronary-phantom.stl")
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
-        r = mesh_surface_file(path, order=1, n_el=2, block_options=BlockOptions(attach=0.0))
+        r = mesh_surface_file(path, order=1, n_el=2, block_options=BlockOptions(attach=0.0), capture=False)
     fid = r.report["fidelity"]
     assert fid["surface_to_wall"]["n_over"] > 0
     worst = fid["far"][0]

@@ -39,6 +39,18 @@ def surface_file(name: str):
 
 
 @functools.lru_cache(maxsize=None)
+def run_uncaptured(name: str, tmp: str):
+    """(Result, warnings) at p = 2 as run, with capture=False: the wall nodes where the
+    projection put them."""
+    run(name, 1, tmp)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        r = mesh_surface_file(surface_file(name), order=2, n_el=2, skeleton_path=f"{tmp}/{name}.json",
+                              capture=False)
+    return r, [str(x.message) for x in w]
+
+
+@functools.lru_cache(maxsize=None)
 def run(name: str, p: int, tmp: str):
     """(Result, warnings) for one surface at order p, n_el=2; p=2 reuses the p=1 skeleton."""
     with warnings.catch_warnings(record=True) as w:
@@ -76,12 +88,9 @@ def closed_volume(V: np.ndarray, F: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
 
 
-# Known gap (issue "From a triangulated vessel surface" stays open): one junction of the coronary
-# phantom (three branches of similar radius, 2.1-2.9 mm) has two sharp carinas, and the mesh wall
-# cuts their tips: by 0.20 r and 0.14 r at input vertices (p = 2, n_el = 2; 0.11-0.12 r at
-# random samples). The run reports the places (fidelity.wall_fidelity, a warning). Its
-# knife-edge lip (below) is followed.
-KNOWN_GAPS = {("coronary-phantom", "fidelity"): "coronary phantom: two sharp carinas of one junction cut by up to 0.20 r"}
+# Known gaps of the shared surfaces: none at present (the coronary phantom's sharp carinas, cut
+# by up to 0.20 r before wall nodes were moved onto them, are followed: test_capture_*)
+KNOWN_GAPS: dict = {}
 
 
 def _known_gap(request, *key):
@@ -170,12 +179,17 @@ def test_wall_fidelity(tmpdir_str, name, request):
     wn = np.unique(mesh.bfaces[mesh.bface_tag == 1])
     x = mesh.points[wn]
     d = np.sqrt(igl.point_mesh_squared_distance(x, Vw, Fw)[0]) / local_radius(sk, x)
-    # input wall sampled (area-weighted, random barycentric points, and every vertex: a sharp
-    # crest's tip is one) -> distance to the mesh wall
-    s = wall_samples(Vw, Fw, 20000, seed=0)[0]
+    # input wall sampled (area-weighted, random barycentric points, every vertex: a sharp
+    # crest's tip is one, and a lattice 0.05 r fine on the triangles beside a crest) -> distance
+    # to the mesh wall
+    s = wall_samples(Vw, Fw, 20000, seed=0, skeleton=sk)[0]
     back = np.sqrt(igl.point_mesh_squared_distance(s, mesh.points, wall_triangles(mesh))[0]) / local_radius(sk, s)
+    # and 200,000 random points of another seed, which the mesh (captured at the first set) never saw
+    s2 = wall_samples(Vw, Fw, 200000, seed=1)[0]
+    back2 = np.sqrt(igl.point_mesh_squared_distance(s2, mesh.points, wall_triangles(mesh))[0]) / local_radius(sk, s2)
     print(f"{name}: wall nodes -> input wall max {d.max():.3g} x r; input wall -> mesh wall max {back.max():.3g}, "
-          f"99.9% {np.quantile(back, 0.999):.3g}, median {np.median(back):.3g} x r")
+          f"99.9% {np.quantile(back, 0.999):.3g}, median {np.median(back):.3g} x r ({len(s)} points); "
+          f"{back2.max():.3g} x r at {len(s2)} others")
     # the run's own report (same samples) says the same
     fid = wall_fidelity(mesh, ps.V, ps.F, ps.wall_faces, sk, samples=s)
     assert np.isclose(fid["surface_to_wall"]["max"], back.max(), rtol=1e-9, atol=1e-12)
@@ -183,6 +197,7 @@ def test_wall_fidelity(tmpdir_str, name, request):
     assert np.isclose(fid["nodes_to_surface_max"], d.max(), rtol=1e-6, atol=1e-12)
     assert d.max() <= 1e-6, f"{name}: a wall node is {d.max():.3g} local radii off the input surface"
     assert back.max() <= 0.10, f"{name}: input wall {back.max():.3g} local radii from the mesh wall"
+    assert back2.max() <= 0.10, f"{name}: input wall {back2.max():.3g} local radii from the mesh wall (seed 1)"
 
 
 @pytest.mark.parametrize("name", SURFACES)
@@ -191,9 +206,10 @@ def test_fidelity_retry_only_where_the_input_is_missed(tmpdir_str, name):
     per half-tube at the junctions near the places missed, and that one is kept only if it is as
     valid, keeps its wall nodes on the surface as well, and misses less by both counts (samples
     over 0.1 r, a largest miss smaller by more than 1%). On the shared surfaces only the coronary
-    misses, at two carinas of one junction; with four layers there those are followed better,
-    but the wall next to its lip is missed as much (0.2017 r, when this was written)."""
-    r, _ = run(name, 2, tmpdir_str)
+    misses, and only with capture=False (wall nodes not moved onto the places missed), at two
+    carinas of one junction; with four layers there those are followed better, but the wall
+    next to its lip is missed as much (0.2017 r, when this was written)."""
+    r, _ = run_uncaptured(name, tmpdir_str) if name == "coronary-phantom" else run(name, 2, tmpdir_str)
     fid = r.report["fidelity"]["surface_to_wall"]
     rt = r.report.get("fidelity_retry")
     if fid["n_over"] == 0 and rt is None:
@@ -330,13 +346,13 @@ def test_coronary_knife_edge_lip_followed(tmpdir_str):
 
 
 def test_coronary_worst_miss_is_named_a_sharp_crest(tmpdir_str):
-    """The coronary phantom's largest miss at p = 2 (the known gap) is at the tip of a spike of
-    its coarse triangulation: the report gives the angle between the normals of the input
+    """The coronary phantom's largest miss at p = 2 with capture=False is at the tip of a spike
+    of its coarse triangulation: the report gives the angle between the normals of the input
     triangles meeting there, and the warning names it. Checked against the input's triangles
     directly (pairs sharing an edge near the place, found with a dict), not the report's edge
     table."""
     name = "coronary-phantom"
-    r, said = run(name, 2, tmpdir_str)
+    r, said = run_uncaptured(name, tmpdir_str)
     worst = r.report["fidelity"]["far"][0]
     ps = prepare_surface(surface_file(name))
     V, Fw = ps.V, ps.F[ps.wall_faces]

@@ -137,7 +137,7 @@ def cmd_mesh(args, con: Console) -> int:
 
     result = mesh_file(args.input, order=args.order, n_el=args.n_el, level=args.level,
                        block_options=_block_options(args), scale=args.scale, skeleton_path=args.skeleton,
-                       retry=args.retry,
+                       retry=args.retry, capture=args.capture,
                        progress=con.progress())
     outputs = write_outputs(result, Path(args.output) if args.output else None,
                             Path(args.vtu) if args.vtu else None, args.msh_version, args.binary)
@@ -181,6 +181,11 @@ def _details(con: Console, result) -> None:
             con.detail(f"retry     {rt['tried']} (the input was missed by > 0.1 r): {b['samples_over']} samples "
                        f"over, max {b['max']:.3g} r -> {a['samples_over']}, {a['max']:.3g} r; "
                        f"{'kept' if rt['kept'] else 'not kept'}")
+    cp = result.report.get("capture")
+    if cp and cp["points_over"]:
+        con.detail(f"capture   {cp['points_over']} input points > 0.1 r from the wall: {cp['captured']} taken by "
+                   f"moving {cp['nodes_moved']} nodes (up to {cp['max_move']:.3g} r), {cp['still_over']} left "
+                   f"(max {cp['max_after']:.3g} r)")
     caps = result.blocks.cap_names
     con.detail("caps      " + ", ".join(f"{n} r={r:.4g}" for n, r in zip(caps, result.blocks.cap_radius)))
 
@@ -378,6 +383,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="surface input: where the mesh misses the surface by more than 0.1 local radii, do "
                         "not mesh once more with four block layers per junction half-tube (by default that "
                         "mesh is kept when it misses less and is as valid)")
+    m.add_argument("--no-capture", action="store_false", dest="capture",
+                   help="surface input: do not move wall nodes onto the points of the surface (sharp crests, "
+                        "spike vertices) that the mesh wall misses by more than 0.1 local radii (by default "
+                        "a node near each is moved onto it, along the surface, wherever every element "
+                        "touched stays valid)")
     m.add_argument("--pictures", default=None, metavar="DIR",
                    help="also write skeleton.png, blocks.png, mesh.png, cut.png (1600x1200) and "
                         "quality_histogram.png (1600x1000) into DIR (needs the viz extra)")

@@ -66,18 +66,22 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> tuple
     return a + u[:, None] * (V[F[f, 1]] - a) + v[:, None] * (V[F[f, 2]] - a), f
 
 
-def wall_samples(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def wall_samples(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0,
+                 skeleton: Skeleton | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The points wall_fidelity measures by default: n random ones (sample_surface), then every
     vertex of the triangles F (a sharp crest's tip is a vertex, and random points come near one
-    rarely). Returns (points (k, 3), a triangle of each (k,), (k,) bool: a random point, inside
-    its triangle)."""
+    rarely), then, with the skeleton given (for the local radius), crest_samples. Returns
+    (points (k, 3), a triangle of each (k,), (k,) bool: a random point, inside its triangle;
+    the lattice's points lie on crest edges too)."""
     import igl
 
     s, f = sample_surface(V, F, n, seed)
     vs = np.unique(F)
-    on_face = np.arange(len(s) + len(vs)) < len(s)
-    return (np.concatenate([s, V[vs]]), np.concatenate([f, igl.point_mesh_squared_distance(V[vs], V, F)[1]]),
-            on_face)
+    fv = igl.point_mesh_squared_distance(V[vs], V, F)[1]
+    c = crest_samples(V, F, skeleton) if skeleton is not None else np.zeros((0, 3))
+    fc = igl.point_mesh_squared_distance(c, V, F)[1] if len(c) else np.zeros(0, dtype=np.int64)
+    on_face = np.concatenate([np.ones(len(s), bool), np.zeros(len(vs), bool), np.zeros(len(c), bool)])
+    return np.concatenate([s, V[vs], c]), np.concatenate([f, fv, fc]).astype(np.int64), on_face
 
 
 
@@ -224,11 +228,12 @@ def _crest_angle(V, E, ang, x: np.ndarray, reach: float) -> float:
 
 def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.ndarray, skeleton: Skeleton,
                   surface=None, n_samples: int = N_SAMPLES, seed: int = 0, tol: float = TOL,
-                  samples: np.ndarray | None = None) -> dict:
+                  samples: np.ndarray | None = None, crests: bool = True) -> dict:
     """Fidelity of mesh to the capped input surface (V, F); wall_faces: (m,) face ids of the wall
     (not the caps). surface: the implicit surface the mesh was projected on (for the thickness of
     the input where it is missed; optional). The input wall is sampled at n_samples random
-    points (seed) and at its vertices (wall_samples); samples: (n, 3) points of the input wall to use instead.
+    points (seed), at its vertices and, with `crests`, on its crests (wall_samples); samples: (n, 3)
+    points of the input wall to use instead.
     Returns a JSON-ready dict (distances in local radii):
     nodes_to_surface_max, surface_to_wall {max, p999, median, n_over, n}, tol, far [{centre,
     samples, max, thickness, thickness_at, crest_angle}] (worst first; the solid's thickness
@@ -243,7 +248,7 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     xn = mesh.points[wn]
     d_nodes = np.sqrt(igl.point_mesh_squared_distance(xn, V, Fw)[0]) / local_radius(skeleton, xn)
     if samples is None:
-        s, f, on_face = wall_samples(V, Fw, n_samples, seed)
+        s, f, on_face = wall_samples(V, Fw, n_samples, seed, skeleton if crests else None)
     else:
         s = np.asarray(samples, dtype=np.float64)
         f = igl.point_mesh_squared_distance(s, V, Fw)[1]

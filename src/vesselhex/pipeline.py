@@ -75,6 +75,7 @@ class Result:
                        "boundary": [self.mesh.tag_names[k] for k in sorted(self.mesh.tag_names)]},
             **({"fidelity": self.report["fidelity"]} if "fidelity" in self.report else {}),
             **({"fidelity_retry": self.report["fidelity_retry"]} if "fidelity_retry" in self.report else {}),
+            **({"capture": self.report["capture"]} if "capture" in self.report else {}),
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "peak_memory_mb": round(peak_memory_mb(), 1),
         }
@@ -400,10 +401,10 @@ def _is_vmtk_centreline(path: Path) -> bool:
 
 def mesh_file(path: str | Path, order: int = 2, n_el: int = 2, level: float = DEFAULT_LEVEL,
               block_options: BlockOptions | None = None, scale: float = 1.0, skeleton_path: str | Path | None = None,
-              progress: ProgressFn | None = None, retry: bool = True) -> Result:
+              progress: ProgressFn | None = None, retry: bool = True, capture: bool = True) -> Result:
     """Mesh a skeleton file (.json, .swc, SynthAorta .bin, VMTK .vtp) or a surface file
-    (.stl, .obj, .ply, .vtp, .vtk), telling them apart by themselves. retry: surface input only
-    (surface_pipeline.mesh_surface_file)."""
+    (.stl, .obj, .ply, .vtp, .vtk), telling them apart by themselves. retry, capture: surface
+    input only (surface_pipeline.mesh_surface_file)."""
     from vesselhex.skeleton.readers import read_skeleton
 
     path = Path(path)
@@ -416,7 +417,7 @@ def mesh_file(path: str | Path, order: int = 2, n_el: int = 2, level: float = DE
         from vesselhex.surface_pipeline import mesh_surface_file
 
         return mesh_surface_file(path, order=order, n_el=n_el, block_options=block_options, scale=scale,
-                                 skeleton_path=skeleton_path, progress=progress, retry=retry)
+                                 skeleton_path=skeleton_path, progress=progress, retry=retry, capture=capture)
     timer = Timer()
     with timer("read"):
         sk = read_skeleton(path)

@@ -26,6 +26,7 @@ MAX_CAP_TERMINAL_DISTANCE = 2.0
 # meshes that miss different places by the same amount are a tie, and the first has the better
 # quality (coronary phantom: both 0.2017 r, min scaled Jacobian 0.129 against 0.082)
 RETRY_GAIN = 0.01
+CAPTURE_MARGIN = 0.9  # x fidelity.TOL: where capture_missed starts
 
 
 def prepare(path: str | Path, scale: float = 1.0):
@@ -75,6 +76,7 @@ def _with_inlet(skeleton: Skeleton, caps: list, cap_term: dict[int, int], option
     return Skeleton(points=skeleton.points, radii=skeleton.radii, edges=skeleton.edges, names=names)
 
 
+
 def _near_junctions(sk: Skeleton, places: list) -> tuple:
     """The places (k, 3) near a junction point (blocks.build.within_reach), as (x, y, z) tuples
     (BlockOptions.four_layers_near)."""
@@ -104,9 +106,22 @@ def _better(new: dict, old: dict) -> bool:
             and new["max"] < (1.0 - RETRY_GAIN) * old["max"])
 
 
+def capture_missed(mesh, sdf, ps, sk: Skeleton):
+    """mesh.capture of the input wall's points (fidelity.wall_samples, with its crests) that the
+    mesh wall misses by more than CAPTURE_MARGIN x fidelity.TOL (between the points, the wall
+    can be a little further): (the mesh, its wall nodes moved onto them where that is valid,
+    capture's info)."""
+    from vesselhex.fidelity import N_SAMPLES, TOL, local_radius, wall_samples
+    from vesselhex.mesh.capture import capture
+
+    s = wall_samples(ps.V, ps.F[ps.wall_faces], N_SAMPLES, 0, sk)[0]
+    X, info = capture(mesh, sdf, s, local_radius(sk, s), tol=CAPTURE_MARGIN * TOL)
+    return (dataclasses.replace(mesh, points=X) if info["captured"] else mesh), info
+
+
 def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_options: BlockOptions | None = None,
                       scale: float = 1.0, skeleton_path: str | Path | None = None, progress=None,
-                      retry: bool = True):
+                      retry: bool = True, capture: bool = True):
     """Mesh a triangulated vessel surface file (.stl, .obj, .ply, .vtp, .vtk).
 
     scale multiplies the surface (and a given skeleton) coordinates. skeleton_path: use this
@@ -117,6 +132,8 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
     retry: where the mesh misses the input by more than 0.1 r and its junctions have two block
     layers per half-tube, mesh once more with four at the junctions near the places missed (at
     every junction when none is near) and keep the better (report["fidelity_retry"]).
+    capture: move wall nodes onto the input's points the mesh wall misses by more than 0.1 r
+    (capture_missed; report["capture"]), before the fidelity is measured and before any retry.
     """
     from vesselhex.fidelity import far_message, wall_fidelity
     from vesselhex.implicit.sdf import SignedDistanceSurface
@@ -149,9 +166,15 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
     def attempt(options, auto):
         blocks, mesh, info = build_and_mesh(sk, sdf, order, n_el, options, progress, timer,
                                             terminal_planes=planes or None, auto=auto)
+        captured = None
+        if capture:
+            with timer("capture"):
+                mesh, captured = capture_missed(mesh, sdf, ps, sk)
         with timer("quality"):
-            report = quality_report(mesh, n_not_proven=info["uncertified"])
+            report = quality_report(mesh, n_not_proven=None if captured and captured["captured"] else info["uncertified"])
         report["block_variant"] = info
+        if captured is not None:
+            report["capture"] = captured
         with timer("fidelity"):
             report["fidelity"] = wall_fidelity(mesh, ps.V, ps.F, ps.wall_faces, sk, surface=sdf)
         return blocks, mesh, report

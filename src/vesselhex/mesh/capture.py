@@ -3,39 +3,58 @@
 A sharp crest of a triangulated surface (the tip of a carina, a spike vertex of a coarse
 triangulation) is a place the closest-point projection of the wall nodes does not reach: the
 nodes come from inside the vessel, land on the crest's flanks, and the mesh wall cuts across the
-tip. capture() takes the given points of the input wall (fidelity.wall_samples) that are further
-than `tol` local radii from the mesh wall, worst first, and moves a wall node near each onto it.
-The move is spread to the nodes around (a compactly supported Wendland weight of the distance),
-whose wall nodes are then put back on the surface by closest point; nodes on a cap and nodes
-already moved onto a point stay where they are. A move is kept only if every element it touches
-stays provably valid (Bezier lower bound of det J > 0) and its scaled Jacobian stays at least
-min(SJ_FLOOR, what it was); of the candidate moves (the CANDIDATES nearest wall nodes, each with
-SUPPORTS spreads) the one leaving the best scaled Jacobian is kept.
+tip. capture() takes given points of the input wall (fidelity.wall_samples and
+fidelity.crest_samples) that are further than `tol` local radii from the mesh wall, worst first,
+and moves a wall node near each onto the input there:
+
+- candidates: the CANDIDATES nearest wall nodes not on a cap (nor moved onto a point before),
+  each sent to the point itself or to the surface BACK_OFF x tol short of it (towards the node:
+  a node exactly on a knife edge leaves its two elements nearly flat there), by at most
+  MAX_STEP local radii;
+- the move is spread to the nodes around it by a Wendland weight of their distance along the
+  node lattice (SUPPORTS radii; along the lattice, so that the wall of another branch across a
+  thin sheet of the input does not follow), and the wall nodes moved are put back on the surface
+  by closest point (a node landing on a face turned away from its own has crossed a crest: the
+  move is rejected);
+- a move counts only if it leaves the point within CAPTURED x tol of the wall and no other
+  point over tol that was not (or further than it was), every element it touches is provably
+  valid (Bezier lower bound of det J > 0) and keeps a scaled Jacobian of at least
+  min(SJ_FLOOR, what it was). Of the moves of the nearest candidate that has any that count,
+  the one leaving the best scaled Jacobian is made. When every candidate move folds an element, the RELAX_TRIES least folded (of those
+  that would capture the point) are tried again with the interior nodes around untangled
+  (mesh.untangle, every boundary node fixed).
+
+Every wall node stays on the surface; cap nodes do not move. PASSES passes, each over the points
+still over tol; a point whose moves all failed (and those within SKIP of it) is tried again
+only after a node near it moved.
 """
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from vesselhex.mesh.hexmesh import HexMesh
 
 TOL = 0.1              # local radii: input points further from the mesh wall are captured
+CAPTURED = 0.8         # x tol: a move counts when it leaves its point at most this far from the wall
 SJ_FLOOR = 0.2         # a move may not bring an element's scaled Jacobian below this (or below what it was)
-CANDIDATES = 4         # wall nodes tried per point, nearest first
-SUPPORTS = (2.0, 3.0, 4.5)  # spread radius, in units of max(move length, the node's wall spacing)
-BACK_OFF = (0.6, 0.3, 0.0)  # x tol local radii: a node goes onto the surface this far from the point, towards where it was
-RELAX_TRIES = 2         # folded moves untangled per point, when no move is valid as it is
-RELAX_SECONDS = 2.0
+CANDIDATES = 3         # wall nodes tried per point, nearest first
+BACK_OFF = (0.6, 0.3, 0.0)  # x tol local radii: where a node goes, short of its point
+SUPPORTS = (2.0, 3.0, 4.5)  # spread radius, x max(move length, the node's wall spacing)
+FLIP = 0.0             # cosine: a re-projected wall node on a face turned this far from its own crossed a crest
+RELAX_TRIES = 1        # folded moves untangled per point, when no move is valid as it is
+RELAX_SECONDS = 0.25   # time limit of one such untangling
 PASSES = 3             # passes over the points still missed
-SKIP = 0.1             # local radii
-CAPTURED = 0.8         # x tol: a move counts when it leaves the point at most this far from the wall
-MAX_MOVES = 200        # at most this many points captured per mesh
-DEBUG = False
-REASONS: list = []
-FLIP = 0.0             # a re-projected wall node whose surface normal turned to this cosine or less crossed a crest: rejected
+RETRY_NEAR = 1.0       # local radii: a failed point is tried again after a node this near it moved
+SKIP = 0.1             # local radii: nor is a point this near a failed one tried before that
+MAX_POINTS = 200       # at most this many points tried per mesh
+TIME_LIMIT = 20.0      # seconds: no point is tried after this
+MAX_STEP = 0.5         # local radii: the longest move of a node onto a point
 
 
 def _wendland(s: np.ndarray) -> np.ndarray:
@@ -44,31 +63,20 @@ def _wendland(s: np.ndarray) -> np.ndarray:
     return (1.0 - s) ** 4 * (4.0 * s + 1.0)
 
 
-def _wall_triangles(bfaces: np.ndarray, p: int) -> np.ndarray:
-    from vesselhex.fidelity import wall_triangles
-
-    return wall_triangles(HexMesh(points=np.zeros((0, 3)), cells=np.zeros((0, 1), np.int64), order=p,
-                                  cell_block=np.zeros(0, np.int32), bfaces=bfaces,
-                                  bface_tag=np.ones(len(bfaces), np.int32)))
-
-
-def _lattice_graph(X: np.ndarray, cells: np.ndarray, p: int) -> sp.csr_matrix:
-    """(N, N) symmetric sparse graph of the node lattice edges of the cells, weighted by length."""
+def lattice_graph(X: np.ndarray, cells: np.ndarray, p: int) -> sp.csr_matrix:
+    """(N, N) symmetric sparse graph of the node lattice edges of the cells (tensor-ordered,
+    order p), weighted by their lengths in X (N, 3)."""
     n = p + 1
     C = cells.reshape(-1, n, n, n)
-    pairs = [np.stack([C[:, 1:].ravel(), C[:, :-1].ravel()], 1), np.stack([C[:, :, 1:].ravel(), C[:, :, :-1].ravel()], 1),
+    pairs = [np.stack([C[:, 1:].ravel(), C[:, :-1].ravel()], 1),
+             np.stack([C[:, :, 1:].ravel(), C[:, :, :-1].ravel()], 1),
              np.stack([C[:, :, :, 1:].ravel(), C[:, :, :, :-1].ravel()], 1)]
-    e = np.unique(np.sort(np.concatenate(pairs), axis=1), axis=0)
+    e = np.sort(np.concatenate(pairs), axis=1).astype(np.int64)
+    key = np.unique(e[:, 0] * len(X) + e[:, 1])
+    e = np.stack([key // len(X), key % len(X)], axis=1)
     w = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1)
     G = sp.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(len(X), len(X)))
     return (G + G.T).tocsr()
-
-
-def _face_normals(surface) -> np.ndarray:
-    """(m, 3) unit normals of the faces surface.closest() names."""
-    V, F = np.asarray(surface.V), np.asarray(surface.F)
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
 def _distances(x: np.ndarray, points: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -77,231 +85,248 @@ def _distances(x: np.ndarray, points: np.ndarray, T: np.ndarray) -> np.ndarray:
     return np.sqrt(igl.point_mesh_squared_distance(np.ascontiguousarray(x), points, T)[0])
 
 
-def _quality(mesh: HexMesh, points: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(Bezier lower bound of det J, sampled scaled Jacobian) of `cells` with node positions `points`."""
-    from vesselhex.mesh.untangle import curved_validity, sampled_validity
+class _Capture:
+    """The state of one capture() run: node positions X, the fixed structures built once, and
+    the distance d (local radii) of every watched point to the current wall."""
 
-    m = dataclasses.replace(mesh, points=points)
-    return curved_validity(m, candidates=np.inf, cells=cells), sampled_validity(m, cells=cells)[0]
+    def __init__(self, mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol: float):
+        from vesselhex.fidelity import wall_triangles
+        from vesselhex.mesh.untangle import sampled_validity
 
+        self.mesh, self.surface, self.tol = mesh, surface, tol
+        self.X = np.array(mesh.points, dtype=np.float64)
+        self.targets, self.radius = targets, radius
+        wall = mesh.bface_tag == 1
+        self.T = wall_triangles(mesh)
+        self.d = _distances(targets, self.X, self.T) / radius
+        wall_nodes = np.unique(mesh.bfaces[wall])
+        self.pinned = np.zeros(len(self.X), dtype=bool)
+        self.pinned[np.unique(mesh.bfaces[~wall])] = True
+        self.on_wall = np.zeros(len(self.X), dtype=bool)
+        self.on_wall[wall_nodes] = True
+        self.movable = wall_nodes[~self.pinned[wall_nodes]]
+        nc = mesh.cells.shape[1]
+        self.node_cells = sp.csr_matrix((np.ones(mesh.cells.size, dtype=np.int8),
+                                         (mesh.cells.ravel(), np.repeat(np.arange(mesh.n_cells), nc))),
+                                        shape=(len(self.X), mesh.n_cells))
+        self.graph = lattice_graph(self.X, mesh.cells, int(mesh.order))
+        V, F = np.asarray(surface.V), np.asarray(surface.F)
+        n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+        self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        # the trees hold the starting positions: queries add `slack`, the longest move so far
+        self.wall_tree, self.tri_tree = cKDTree(self.X[self.movable]), cKDTree(self.X[self.T[:, 0]])
+        self.target_tree = cKDTree(targets)
+        self.slack = 0.0
+        self.sj = np.full(mesh.n_cells, np.inf)  # scaled Jacobian of the cells, where computed
+        self._sj_known = np.zeros(mesh.n_cells, dtype=bool)
+        self._sampled_validity = sampled_validity
 
-def _try_move(X, n0, dest, rho, graph, pinned, on_wall, surface, normals, node_cells, mesh, folded=None):
-    """Node n0 onto dest (3,), nodes within rho moving with it by the Wendland weight, wall nodes
-    back on the surface. Returns (min scaled Jacobian of the cells touched, the nodes moved (m,),
-    their new positions (m, 3)), or None when a wall node crossed a crest or a touched cell is
-    not provably valid or its scaled Jacobian fell below min(SJ_FLOOR, what it was)."""
-    move = dest - X[n0]
-    from scipy.sparse.csgraph import dijkstra
+    # ------------------------------------------------------------------ quality of a trial
+    def _sj_before(self, cells: np.ndarray) -> float:
+        new = cells[~self._sj_known[cells]]
+        if new.size:
+            self.sj[new] = self._sampled_validity(dataclasses.replace(self.mesh, points=self.X), cells=new)[0]
+            self._sj_known[new] = True
+        return float(self.sj[cells].min())
 
-    # distance along the element lattice: nodes across a thin sheet of the input (the wall of
-    # another branch) are near in space but not in the mesh
-    g = dijkstra(graph, indices=n0, limit=rho)
-    nb = np.flatnonzero(np.isfinite(g))
-    w = _wendland(g[nb] / rho)
-    w[pinned[nb]] = 0.0
-    w[nb == n0] = 1.0
-    keep = w > 0
-    nb, w = nb[keep], w[keep]
-    Y = X[nb] + w[:, None] * move
-    ow = on_wall[nb] & (nb != n0)
-    if ow.any():
-        back, fb = surface.closest(Y[ow])
-        # a wall node pulled past a crest lands on its far flank: the surface there faces away
-        # from where the node was
-        if np.any(np.einsum("ij,ij->i", normals[fb], normals[surface.closest(X[nb[ow]])[1]]) < FLIP):
-            if DEBUG: REASONS.append("flip")
-            return None
-        Y[ow] = back
-    Y[nb == n0] = dest
-    return _judge(X, nb, Y, node_cells, mesh, folded)
+    def judge(self, nb: np.ndarray, Y: np.ndarray, folded: list | None = None):
+        """(min scaled Jacobian of the cells touched, nb, Y) for nodes nb moved to Y (m, 3), or
+        None when a touched cell is folded or not provably valid (then (count, nb, Y, those
+        cells) is appended to `folded`, if given) or its scaled Jacobian fell below
+        min(SJ_FLOOR, before). The Bezier bound is computed only for moves that pass the rest."""
+        from vesselhex.mesh.untangle import curved_validity
 
-
-def _judge(X, nb, Y, node_cells, mesh, folded=None):
-    """(min scaled Jacobian of the cells touched, nb, Y) for nodes nb moved to Y, or None when a
-    touched cell is not provably valid (appended to `folded` as (count, nb, Y, cells, bound)
-    when a list is given) or its scaled Jacobian fell below min(SJ_FLOOR, what it was)."""
-    cells = np.unique(node_cells[nb].indices)
-    X_try = X.copy()
-    X_try[nb] = Y
-    sj0 = _quality(mesh, X, cells)[1]
-    bound, sj = _quality(mesh, X_try, cells)
-    if np.any(~(bound > 0)):
-        if DEBUG: REASONS.append("invalid")
-        if folded is not None:
-            folded.append((int(np.count_nonzero(~(bound > 0))), nb, Y, cells, bound))
-        return None
-    if sj.min() < min(SJ_FLOOR, sj0.min()):
-        if DEBUG: REASONS.append(f"sj{sj.min():.2f}<{sj0.min():.2f}")
-        return None
-    return float(sj.min()), nb, Y
-
-
-def _relaxed(X, folded, node_cells, mesh, time_limit: float):
-    """A folded move (see _judge) with the nodes around untangled (mesh.untangle, every boundary
-    node fixed): (min scaled Jacobian, nodes moved, their positions), or None."""
-    from vesselhex.mesh.untangle import untangle
-
-    _, nb, Y, cells, bound = folded
-    Xt = X.copy()
-    Xt[nb] = Y
-    m = dataclasses.replace(mesh, points=Xt)
-    seed = np.zeros(mesh.n_cells, dtype=bool)
-    seed[cells[~(bound > 0)]] = True
-    rep = untangle(m, seed=seed, time_limit=time_limit)
-    if rep["after"]:
-        if DEBUG: REASONS.append("untangle failed")
-        return None
-    changed = np.flatnonzero(np.any(Xt != X, axis=1))
-    return _judge(X, changed, Xt[changed], node_cells, mesh)
-
-
-def _best_move(X, k, t, rk, d, targets, radius, target_tree, tol, slack, movable, pinned, on_wall, wall_tree, tri_tree, T, graph, surface,
-               normals, node_cells, mesh):
-    """Of the candidate moves for the point t (3,) (missed by dk local radii rk), the one leaving
-    the touched cells the best scaled Jacobian and t within CAPTURED x tol of the wall: (min
-    scaled Jacobian, node, nodes moved (m,), their positions (m, 3)), or None."""
-    best = None
-    _, near = wall_tree.query(t, k=min(CANDIDATES + 4, len(movable)))
-    cand = movable[np.atleast_1d(near)]
-    cand = cand[~pinned[cand]]
-    cand = cand[np.argsort(np.linalg.norm(X[cand] - t, axis=1))][:CANDIDATES]
-    R = d[k] * rk + slack
-
-    def fits(n0, nb, Y, spacing, tri) -> bool:
-        """t within CAPTURED x tol of the wall after the move, and no other point left over tol
-        by it (or further than it was)."""
-        X_try = X.copy()
+        cells = np.unique(self.node_cells[nb].indices)
+        X_try = self.X.copy()
         X_try[nb] = Y
-        if float(_distances(t[None], X_try, T[tri])[0]) / rk > CAPTURED * tol:
-            if DEBUG: REASONS.append("miss")
-            return False
-        reach = float(np.linalg.norm(Y - X[n0], axis=1).max()) + spacing
-        pts = np.asarray(target_tree.query_ball_point(X[n0], reach), dtype=np.int64)
-        if pts.size:
-            tri2 = np.asarray(tri_tree.query_ball_point(X[n0], 2.0 * reach + slack + (d[pts] * radius[pts]).max()),
-                              dtype=np.int64)
-            dn = _distances(targets[pts], X_try, T[tri2]) / radius[pts]
-            if np.any(dn > np.maximum(d[pts], tol)):
-                if DEBUG: REASONS.append("others")
-                return False
-        return True
+        m = dataclasses.replace(self.mesh, points=X_try)
+        sj = self._sampled_validity(m, cells=cells)[0]
+        bad = ~(sj > 0)
+        if not bad.any():
+            if sj.min() < min(SJ_FLOOR, self._sj_before(cells)):
+                return None
+            bad = ~(curved_validity(m, candidates=np.inf, cells=cells) > 0)
+            if not bad.any():
+                return float(sj.min()), nb, Y
+        if folded is not None:
+            folded.append((int(np.count_nonzero(bad)), nb, Y, cells[bad]))
+        return None
 
-    folded: list = []
-    for n0 in cand:
-        spacing = float(wall_tree.query(X[n0], k=2)[0][1])
-        tri = np.asarray(tri_tree.query_ball_point(t, R + (2.0 + max(SUPPORTS)) * spacing), dtype=np.int64)
-        away = X[n0] - t
-        for back_off in BACK_OFF:
-            dest = t if back_off == 0 else surface.closest(t + back_off * tol * rk * away / np.linalg.norm(away))[0][0]
-            for f in SUPPORTS:
-                seen = len(folded)
-                got = _try_move(X, n0, dest, f * max(float(np.linalg.norm(dest - X[n0])), spacing), graph,
-                                pinned, on_wall, surface, normals, node_cells, mesh, folded)
-                if len(folded) > seen:
-                    folded[-1] = folded[-1] + (n0, spacing, tri)
-                if got is None or (best is not None and got[0] <= best[0]):
+    # ------------------------------------------------------------------ one move
+    def spread(self, n0: int, dest: np.ndarray, rho: float):
+        """Node n0 onto dest (3,), the nodes within rho of it along the lattice moving with it
+        by the Wendland weight, wall nodes back on the surface: (nodes (m,), positions (m, 3)),
+        or None when a wall node crossed a crest."""
+        X = self.X
+        move = dest - X[n0]
+        g = dijkstra(self.graph, indices=n0, limit=rho)
+        nb = np.flatnonzero(np.isfinite(g))
+        w = _wendland(g[nb] / rho)
+        w[self.pinned[nb]] = 0.0
+        w[nb == n0] = 1.0
+        keep = w > 0
+        nb, w = nb[keep], w[keep]
+        Y = X[nb] + w[:, None] * move
+        ow = self.on_wall[nb] & (nb != n0)
+        if ow.any():
+            back, fb = self.surface.closest(Y[ow])
+            own = self.surface.closest(X[nb[ow]])[1]
+            if np.any(np.einsum("ij,ij->i", self.normals[fb], self.normals[own]) < FLIP):
+                return None
+            Y[ow] = back
+        Y[nb == n0] = dest
+        return nb, Y
+
+    def fits(self, k: int, n0: int, nb: np.ndarray, Y: np.ndarray, spacing: float) -> bool:
+        """Point k within CAPTURED x tol of the wall after nodes nb moved to Y, and no other
+        point left over tol by it (or further than it was)."""
+        X_try = self.X.copy()
+        X_try[nb] = Y
+        t, rk = self.targets[k], self.radius[k]
+        reach = float(np.linalg.norm(Y - self.X[n0], axis=1).max()) + spacing
+        pts = np.union1d(np.asarray(self.target_tree.query_ball_point(self.X[n0], reach), dtype=np.int64), [k])
+        far = float((self.d[pts] * self.radius[pts]).max())
+        tri = np.asarray(self.tri_tree.query_ball_point(self.X[n0], 2.0 * reach + self.slack + far), dtype=np.int64)
+        dn = _distances(self.targets[pts], X_try, self.T[tri]) / self.radius[pts]
+        mine = pts == k
+        return bool(dn[mine][0] <= CAPTURED * self.tol and
+                    np.all(dn[~mine] <= np.maximum(self.d[pts[~mine]], self.tol)))
+
+    def relaxed(self, k: int, n0: int, folded: tuple, spacing: float, time_limit: float):
+        """A folded move (see judge) with the nodes around untangled (mesh.untangle): first the
+        interior ones, every boundary node fixed; then with the wall nodes sliding on the
+        surface too (n0, caps and the nodes moved onto points before stay). As judge, or None
+        (also when the sliding took the wall off point k or another point: fits)."""
+        from vesselhex.mesh.untangle import untangle
+
+        _, nb, Y, bad = folded
+        seed = np.zeros(self.mesh.n_cells, dtype=bool)
+        seed[bad] = True
+        pinned = self.pinned.copy()
+        pinned[n0] = True
+        for surface in (None, self.surface):
+            Xt = self.X.copy()
+            Xt[nb] = Y
+            rep = untangle(dataclasses.replace(self.mesh, points=Xt), seed=seed, time_limit=time_limit,
+                           surface=surface, pinned=pinned)
+            if rep["after"]:
+                continue
+            changed = np.flatnonzero(np.any(Xt != self.X, axis=1))
+            got = self.judge(changed, Xt[changed])
+            if got is not None and (surface is None or self.fits(k, n0, changed, Xt[changed], spacing)):
+                return got
+        return None
+
+    def best_move(self, k: int):
+        """The move that captures point k (see the module's docstring): (node, nodes moved (m,),
+        their positions (m, 3)), or None."""
+        X, t, rk = self.X, self.targets[k], self.radius[k]
+        _, near = self.wall_tree.query(t, k=min(CANDIDATES + 4, len(self.movable)))
+        cand = self.movable[np.atleast_1d(near)]
+        cand = cand[~self.pinned[cand]]
+        cand = cand[np.argsort(np.linalg.norm(X[cand] - t, axis=1))][:CANDIDATES]
+        best, folded = None, []
+        for n0 in cand:
+            spacing = float(self.wall_tree.query(X[n0], k=2)[0][1])
+            away = (X[n0] - t) / max(float(np.linalg.norm(X[n0] - t)), 1e-300)
+            for back_off in BACK_OFF:
+                dest = t if back_off == 0 else self.surface.closest(t + back_off * self.tol * rk * away)[0][0]
+                if np.linalg.norm(dest - X[n0]) > MAX_STEP * rk:
                     continue
-                if fits(n0, got[1], got[2], spacing, tri):
-                    best = (got[0], n0, got[1], got[2])
-    if best is None and folded:
-        # the folds a move makes come mostly from the interior nodes, which the weight moves
-        # too little or too much: untangle them, the wall as moved, for the moves that fold
-        # least and would capture the point
-        folded.sort(key=lambda f: (f[0], -float(np.min(f[4]))))
+                for f in SUPPORTS:
+                    moved = self.spread(n0, dest, f * max(float(np.linalg.norm(dest - X[n0])), spacing))
+                    if moved is None:
+                        continue
+                    seen = len(folded)
+                    got = self.judge(*moved, folded)
+                    if len(folded) > seen:
+                        folded[-1] = folded[-1] + (n0, spacing)
+                    if got is not None and (best is None or got[0] > best[0]) and self.fits(k, n0, got[1], got[2], spacing):
+                        best = (got[0], n0, got[1], got[2])
+            if best is not None:  # the nearest node that can take the point does
+                return best[1:]
+        # every move folds: the folds come mostly from interior nodes the weight moved too much
+        # or too little
+        folded.sort(key=lambda f: f[0])
         tries = 0
         for fo in folded:
             if tries >= RELAX_TRIES:
                 break
-            n0, spacing, tri = fo[5:]
-            if not fits(n0, fo[1], fo[2], spacing, tri):
+            n0, spacing = fo[4:]
+            if not self.fits(k, n0, fo[1], fo[2], spacing):
                 continue
             tries += 1
-            got = _relaxed(X, fo[:5], node_cells, mesh, RELAX_SECONDS)
+            got = self.relaxed(k, n0, fo[:4], spacing, RELAX_SECONDS)
             if got is not None:
-                return (got[0], n0, got[1], got[2])
-    return best
+                return n0, got[1], got[2]
+        return None
+
+    def make(self, n0: int, nb: np.ndarray, Y: np.ndarray) -> float:
+        """Move nodes nb to Y, pin n0, update the distances of the watched points near: the
+        longest node move (length units)."""
+        step = float(np.linalg.norm(Y - self.X[nb], axis=1).max())
+        self.slack = max(self.slack, step)
+        self.X[nb] = Y
+        self.pinned[n0] = True
+        cells = np.unique(self.node_cells[nb].indices)
+        self._sj_known[cells] = False
+        reach = float(np.linalg.norm(self.X[nb] - self.X[n0], axis=1).max()) + self.slack
+        near = np.asarray(self.target_tree.query_ball_point(self.X[n0], 2.0 * reach), dtype=np.int64)
+        if near.size:
+            far = float((self.d[near] * self.radius[near]).max())
+            tri = np.asarray(self.tri_tree.query_ball_point(self.X[n0], 3.0 * reach + far), dtype=np.int64)
+            self.d[near] = _distances(self.targets[near], self.X, self.T[tri]) / self.radius[near]
+        return step
 
 
 def capture(mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol: float = TOL,
-            max_moves: int = MAX_MOVES) -> tuple[np.ndarray, dict]:
+            max_points: int = MAX_POINTS, time_limit: float = TIME_LIMIT) -> tuple[np.ndarray, dict]:
     """Move wall nodes of `mesh` onto the points `targets` (k, 3) of the input wall that the
-    mesh wall misses by more than tol x radius (k,) (local radii, length units).
+    mesh wall misses by more than tol x radius (k,) (local radii in length units), as the
+    module's docstring says.
 
-    surface: the SignedDistanceSurface the wall nodes lie on (V, F, closest(x) -> (points, faces)).
-    Returns (new points (N, 3), info) with info = {"points_over": how many targets were over
-    tol before, "captured": points a node was moved onto, "not_captured": points no candidate
-    move could take validly, "nodes_moved": nodes displaced (the captured and those around),
-    "max_move": the longest node move in local radii}. mesh is not modified.
+    surface: the SignedDistanceSurface the wall nodes lie on (V, F, closest). At most
+    max_points points are tried, and none after time_limit seconds. mesh is not modified. Returns (points (N, 3), info) with info = {"points_over": targets over tol before,
+    "captured": points a node was moved onto, "still_over": targets over tol after, "max_after":
+    their largest distance (local radii), "nodes_moved", "max_move": the longest node move in
+    local radii}.
     """
-    p = int(mesh.order)
-    X = np.array(mesh.points, dtype=np.float64)
-    wall = mesh.bface_tag == 1
-    T = _wall_triangles(mesh.bfaces[wall], p)
     targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
     radius = np.asarray(radius, dtype=np.float64).reshape(-1)
-    d = _distances(targets, X, T) / radius
-    over = np.flatnonzero(d > tol)
-    info = {"points_over": int(over.size), "captured": 0, "not_captured": 0, "nodes_moved": 0, "max_move": 0.0}
+    c = _Capture(mesh, surface, targets, radius, tol)
+    over = np.flatnonzero(c.d > tol)
+    info = {"points_over": int(over.size), "captured": 0, "still_over": int(over.size),
+            "max_after": float(c.d.max()) if c.d.size else 0.0, "nodes_moved": 0, "max_move": 0.0}
     if over.size == 0:
-        return X, info
-    wall_nodes = np.unique(mesh.bfaces[wall])
-    pinned = np.zeros(len(X), dtype=bool)
-    pinned[np.unique(mesh.bfaces[~wall])] = True
-    on_wall = np.zeros(len(X), dtype=bool)
-    on_wall[wall_nodes] = True
-    movable = wall_nodes[~pinned[wall_nodes]]
-    node_cells = sp.csr_matrix((np.ones(mesh.cells.size, dtype=np.int8),
-                                (mesh.cells.ravel(), np.repeat(np.arange(mesh.n_cells), mesh.cells.shape[1]))),
-                               shape=(len(X), mesh.n_cells))
-    graph, wall_tree = _lattice_graph(X, mesh.cells, p), cKDTree(X[movable])
-    normals = _face_normals(surface)
-    tri_tree, target_tree = cKDTree(X[T[:, 0]]), cKDTree(targets)
-    # points a move may bring over tol: those not far under it (the rest are measured at the end
-    # by the caller's fidelity check)
-    watch = np.flatnonzero(d > 0.5 * tol)
-    moved = np.zeros(len(X), dtype=bool)
-    slack = 0.0  # the longest move so far: the trees hold the starting positions
-    done = 0
+        return c.X, info
+    start = c.X.copy()
+    failed_at: dict[int, int] = {}  # point -> moves made when it failed
+    moves: list[np.ndarray] = []  # where nodes were moved to
+    tried, t0 = 0, time.perf_counter()
     for _ in range(PASSES):
-        # worst first; a point near one no move could take (within SKIP radii) is left to the
-        # next pass, which comes only if this one moved something
-        failed: list[np.ndarray] = []
-        before = info["captured"]
-        for k in watch[np.argsort(-d[watch])]:
-            if done >= max_moves:
+        made = len(moves)
+        for k in np.flatnonzero(c.d > tol)[np.argsort(-c.d[c.d > tol])]:
+            if tried >= max_points or time.perf_counter() - t0 > time_limit:
                 break
-            if d[k] <= tol:
+            if c.d[k] <= tol:
                 continue
-            t, rk = targets[k], radius[k]
-            if failed and np.min(np.linalg.norm(np.asarray(failed) - t, axis=1)) <= SKIP * rk:
+            # a point at (or next to) one whose moves all failed waits for a node near that to move
+            if any(np.linalg.norm(targets[j] - targets[k]) <= SKIP * radius[k]
+                   and not any(np.linalg.norm(x - targets[j]) <= RETRY_NEAR * radius[j] for x in moves[m:])
+                   for j, m in failed_at.items()):
                 continue
-            done += 1
-            best = _best_move(X, k, t, rk, d, targets, radius, target_tree, tol, slack, movable, pinned, on_wall, wall_tree, tri_tree, T,
-                              graph, surface, normals, node_cells, mesh)
-            if best is None:
-                if DEBUG:
-                    import collections
-                    print("FAIL", k, round(d[k], 3), t, collections.Counter(REASONS)); REASONS.clear()
-                failed.append(t)
+            tried += 1
+            got = c.best_move(int(k))
+            if got is None:
+                failed_at[int(k)] = len(moves)
                 continue
-            _, n0, nb, Y = best
-            step = np.linalg.norm(Y - X[nb], axis=1)
-            slack = max(slack, float(step.max()))
-            info["max_move"] = max(info["max_move"], float(step.max() / rk))
-            X[nb] = Y
-            moved[nb] = True
-            pinned[n0] = True
+            step = c.make(*got)
+            info["max_move"] = max(info["max_move"], float(step / radius[k]))
+            moves.append(c.X[got[0]].copy())
             info["captured"] += 1
-            # the watched points near the move, to the wall triangles near them
-            reach = float(np.linalg.norm(X[nb] - X[n0], axis=1).max()) + slack
-            near = watch[np.linalg.norm(targets[watch] - X[n0], axis=1) <= 2.0 * reach + 2.0 * rk]
-            if near.size:
-                tri = np.asarray(tri_tree.query_ball_point(X[n0], 3.0 * reach + 2.0 * rk + (d[near] * radius[near]).max()),
-                                 dtype=np.int64)
-                d[near] = _distances(targets[near], X, T[tri]) / radius[near]
-        if info["captured"] == before or done >= max_moves:
+        if len(moves) == made or tried >= max_points or time.perf_counter() - t0 > time_limit:
             break
-    over_after = watch[d[watch] > tol]
-    info["not_captured"] = int(over_after.size)
-    info["nodes_moved"] = int(moved.sum())
-    return X, info
+    still = c.d > tol
+    info.update(still_over=int(still.sum()), max_after=float(c.d.max()),
+                nodes_moved=int(np.count_nonzero(np.any(c.X != start, axis=1))))
+    return c.X, info

@@ -83,7 +83,8 @@ def one_blas_thread():
 
 
 def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
-             surface=None, seed: np.ndarray | None = None, release: bool = False) -> dict:
+             surface=None, seed: np.ndarray | None = None, release: bool = False,
+             pinned: np.ndarray | None = None) -> dict:
     """Untangle the folded elements of `mesh` in place (mesh.points): linear meshes through
     the corner form (untangle_linear: first with the wall fixed, then, where folds remain and a
     surface is given, with wall nodes sliding along it), curved ones through their true Jacobian
@@ -97,17 +98,18 @@ def untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: fl
     Returns the report of the stage applied ("before" / "after": folded or uncertified
     elements, all of which are in the seed) with "cells": (k,) the sub-mesh's elements (the only
     ones whose geometry can have changed), "undo": (node ids, their positions before) and
-    "seconds".
+    "seconds". pinned: (N,) bool nodes that never move.
 
     release: the last resort where folds survive all that (a wall face straddling a feature
     finer than its elements, such as a thin sheet's edge): the wall nodes of the seed's elements
     (not of caps or their rims) move freely, off the surface, in one curved stage."""
     with one_blas_thread():
-        return _untangle(mesh, layers, max_iter, time_limit, surface, seed, release)
+        return _untangle(mesh, layers, max_iter, time_limit, surface, seed, release, pinned)
 
 
 def _untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: float = 60.0,
-              surface=None, seed: np.ndarray | None = None, release: bool = False) -> dict:
+              surface=None, seed: np.ndarray | None = None, release: bool = False,
+              pinned: np.ndarray | None = None) -> dict:
     """untangle without the BLAS thread setting."""
     t0 = time.perf_counter()
     left = lambda: max(0.0, time_limit - (time.perf_counter() - t0))  # noqa: E731
@@ -120,7 +122,8 @@ def _untangle(mesh: HexMesh, layers: int = 2, max_iter: int = 300, time_limit: f
         return {"before": 0, "after": 0, "moved": 0, "cells": np.zeros(0, dtype=np.int64),
                 "undo": (np.zeros(0, dtype=np.int64), np.zeros((0, 3))), "seconds": time.perf_counter() - t0}
     cid = np.flatnonzero(_element_neighbourhood(mesh.cells, seed, layers + 2, mesh.n_points, p))
-    sub, used, pinned = _submesh(mesh, cid)
+    sub, used, shared = _submesh(mesh, cid)
+    pinned = shared if pinned is None else shared | pinned[used]
     undo = (used, sub.points.copy())
     if release:
         rep = untangle_curved(sub, layers, max_iter, time_limit=left(), pinned=pinned, surface=surface,
