@@ -92,3 +92,29 @@ def test_capture_leaves_a_mesh_that_misses_nothing_alone(tmp_path):
     X, info = capture(r.mesh, r.surface, s, np.full(len(s), R))
     assert info["points_over"] == info["captured"] == info["nodes_moved"] == 0
     assert np.array_equal(X, r.mesh.points)
+
+
+def test_cli_reports_the_capture_and_can_turn_it_off(tmp_path, capsys):
+    """`vesselhex mesh` on the ridged tube: a capture line in the summary and "capture" in
+    --json; with --no-capture neither, and the mesh misses the crest as without capture."""
+    import json
+
+    from vesselhex.cli import main
+
+    path, crest = ridged_tube(tmp_path, 0.4, 0.2)
+    out = tmp_path / "ridge.msh"
+    assert main(["mesh", str(path), "-p", "2", "-n", "2", "-o", str(out), "--no-retry"]) == 0
+    text = capsys.readouterr().out
+    line = next(ln for ln in text.splitlines() if ln.startswith("capture"))
+    assert "taken by moving" in line and "; 0 left," in line
+    assert main(["mesh", str(path), "-p", "2", "-n", "2", "-o", str(out), "--no-retry", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["capture"]["captured"] >= 1 and summary["capture"]["tol"] == pytest.approx(0.09)
+    assert "capture" in summary["timings_s"]
+    assert main(["mesh", str(path), "-p", "2", "-n", "2", "-o", str(out), "--no-retry", "--no-capture",
+                 "--json"]) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert "capture" not in plain and "capture" not in plain["timings_s"]
+    m = meshio.read(out)
+    assert m.points.shape[0] > 0
+    assert plain["fidelity"]["surface_to_wall"]["n_over"] > 0

@@ -77,6 +77,12 @@ def _names(names: list[str], most: int = 8) -> str:
     return ", ".join(names[:most - 2]) + f", ... {names[-1]} ({len(names)} groups)"
 
 
+def _capture_line(cp: dict) -> str:
+    return (f"capture   {cp['captured']} of the {cp['points_over']:,d} input points the wall missed by > "
+            f"{cp['tol']:g} r taken by moving {cp['nodes_moved']:,d} nodes (up to {cp['max_move']:.3g} r); "
+            f"{cp['still_over']:,d} left, max {cp['max_after']:.3g} r")
+
+
 def print_summary(con: Console, summary: dict, outputs: list[str]) -> None:
     from vesselhex.fidelity import describe
 
@@ -91,6 +97,7 @@ def print_summary(con: Console, summary: dict, outputs: list[str]) -> None:
            "(Bezier lower bound of det J <= 0, gmsh's minDetJac criterion)"]
           if summary.get("n_not_proven_valid") else []),
         *([f"fidelity  {describe(summary['fidelity'])}"] if "fidelity" in summary else []),
+        *([_capture_line(summary["capture"])] if summary.get("capture", {}).get("points_over") else []),
         "groups    volume: " + _names(summary["groups"]["volume"])
         + "; boundary: " + _names(summary["groups"]["boundary"]),
         "time      " + "  ".join(f"{k} {v:.2f}s" for k, v in summary["timings_s"].items())
@@ -181,11 +188,6 @@ def _details(con: Console, result) -> None:
             con.detail(f"retry     {rt['tried']} (the input was missed by > 0.1 r): {b['samples_over']} samples "
                        f"over, max {b['max']:.3g} r -> {a['samples_over']}, {a['max']:.3g} r; "
                        f"{'kept' if rt['kept'] else 'not kept'}")
-    cp = result.report.get("capture")
-    if cp and cp["points_over"]:
-        con.detail(f"capture   {cp['points_over']} input points > 0.1 r from the wall: {cp['captured']} taken by "
-                   f"moving {cp['nodes_moved']} nodes (up to {cp['max_move']:.3g} r), {cp['still_over']} left "
-                   f"(max {cp['max_after']:.3g} r)")
     caps = result.blocks.cap_names
     con.detail("caps      " + ", ".join(f"{n} r={r:.4g}" for n, r in zip(caps, result.blocks.cap_radius)))
 

@@ -286,16 +286,17 @@ def capture(mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol
     module's docstring says.
 
     surface: the SignedDistanceSurface the wall nodes lie on (V, F, closest). At most
-    max_points points are tried, and none after time_limit seconds. mesh is not modified. Returns (points (N, 3), info) with info = {"points_over": targets over tol before,
-    "captured": points a node was moved onto, "still_over": targets over tol after, "max_after":
-    their largest distance (local radii), "nodes_moved", "max_move": the longest node move in
-    local radii}.
+    max_points points are tried, and none after time_limit seconds. mesh is not modified.
+    Returns (points (N, 3), info) with info = {"tol", "points_over": targets over tol before,
+    "captured": points a node was moved onto, "still_over": targets over tol after,
+    "max_after": the targets' largest distance after (local radii), "nodes_moved",
+    "max_move": the longest node move in local radii}.
     """
     targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
     radius = np.asarray(radius, dtype=np.float64).reshape(-1)
     c = _Capture(mesh, surface, targets, radius, tol)
     over = np.flatnonzero(c.d > tol)
-    info = {"points_over": int(over.size), "captured": 0, "still_over": int(over.size),
+    info = {"tol": float(tol), "points_over": int(over.size), "captured": 0, "still_over": int(over.size),
             "max_after": float(c.d.max()) if c.d.size else 0.0, "nodes_moved": 0, "max_move": 0.0}
     if over.size == 0:
         return c.X, info
