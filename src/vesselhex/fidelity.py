@@ -3,9 +3,9 @@
 Distances are in local vessel radii: the radius of the nearest skeleton point, the skeleton
 densified along its segments. Two directions are measured:
 - wall nodes -> input wall: how well the nodes were projected (should be ~1e-9);
-- input wall -> mesh wall: area-weighted random samples of the input wall (caps excluded), and
-  its vertices, to the mesh's wall, each wall quad split into the 2 p^2 triangles of its node
-  lattice. This catches what the blocks do not follow: a branch cut short, a fin or blade of
+- input wall -> mesh wall: area-weighted random samples of the input wall (caps excluded), its
+  vertices, and a lattice 0.05 r fine on the triangles beside its crests (crest_samples), to
+  the mesh's wall, each wall quad split into the 2 p^2 triangles of its node lattice. This catches what the blocks do not follow: a branch cut short, a fin or blade of
   the input finer than the blocks, the tip of a sharp crest. Samples further than `tol` are
   grouped into clusters (one per place), each with the input's thickness there (the solid
   across it, outwards) and how sharply its triangles meet there, so a report can say what was

@@ -54,6 +54,7 @@ RETRY_NEAR = 1.0       # local radii: a failed point is tried again after a node
 SKIP = 0.1             # local radii: nor is a point this near a failed one tried before that
 MAX_POINTS = 200       # at most this many points tried per mesh
 TIME_LIMIT = 20.0      # seconds: no point is tried after this
+STALL = 25             # nor after this many points in a row that no move could take
 MAX_STEP = 0.5         # local radii: the longest move of a node onto a point
 
 
@@ -286,7 +287,8 @@ def capture(mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol
     module's docstring says.
 
     surface: the SignedDistanceSurface the wall nodes lie on (V, F, closest). At most
-    max_points points are tried, and none after time_limit seconds. mesh is not modified.
+    max_points points are tried, and none after time_limit seconds or STALL failures in a
+    row. mesh is not modified.
     Returns (points (N, 3), info) with info = {"tol", "points_over": targets over tol before,
     "captured": points a node was moved onto, "still_over": targets over tol after,
     "max_after": the targets' largest distance after (local radii), "nodes_moved",
@@ -303,7 +305,7 @@ def capture(mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol
     start = c.X.copy()
     failed_at: dict[int, int] = {}  # point -> moves made when it failed
     moves: list[np.ndarray] = []  # where nodes were moved to
-    tried, t0 = 0, time.perf_counter()
+    tried, streak, t0 = 0, 0, time.perf_counter()
     for _ in range(PASSES):
         made = len(moves)
         for k in np.flatnonzero(c.d > tol)[np.argsort(-c.d[c.d > tol])]:
@@ -320,12 +322,16 @@ def capture(mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol
             got = c.best_move(int(k))
             if got is None:
                 failed_at[int(k)] = len(moves)
+                streak += 1
+                if streak >= STALL:
+                    break
                 continue
+            streak = 0
             step = c.make(*got)
             info["max_move"] = max(info["max_move"], float(step / radius[k]))
             moves.append(c.X[got[0]].copy())
             info["captured"] += 1
-        if len(moves) == made or tried >= max_points or time.perf_counter() - t0 > time_limit:
+        if len(moves) == made or tried >= max_points or time.perf_counter() - t0 > time_limit or streak >= STALL:
             break
     still = c.d > tol
     info.update(still_over=int(still.sum()), max_after=float(c.d.max()),
