@@ -48,13 +48,15 @@ BACK_OFF = (0.6, 0.3, 0.0)  # x tol local radii: where a node goes, short of its
 SUPPORTS = (2.0, 3.0, 4.5)  # spread radius, x max(move length, the node's wall spacing)
 FLIP = 0.0             # cosine: a re-projected wall node on a face turned this far from its own crossed a crest
 RELAX_TRIES = 1        # folded moves untangled per point, when no move is valid as it is
-RELAX_SECONDS = 0.25   # time limit of one such untangling
+RELAX_ITER = 20        # iterations per stage of one such untangling (what bounds it, so that a slower
+RELAX_SECONDS = 5.0    # machine gives the same mesh; the time limit is only a guard)
 PASSES = 3             # passes over the points still missed
 RETRY_NEAR = 1.0       # local radii: a failed point is tried again after a node this near it moved
 SKIP = 0.1             # local radii: nor is a point this near a failed one tried before that
 MAX_POINTS = 200       # at most this many points tried per mesh
-TIME_LIMIT = 20.0      # seconds: no point is tried after this
+TIME_LIMIT = 60.0      # seconds: no point is tried after this (a guard: max_points and STALL bound it)
 STALL = 25             # nor after this many points in a row that no move could take
+REGION = 3.0           # local radii around the points missed: the cells worked on
 MAX_STEP = 0.5         # local radii: the longest move of a node onto a point
 
 
@@ -90,18 +92,18 @@ class _Capture:
     """The state of one capture() run: node positions X, the fixed structures built once, and
     the distance d (local radii) of every watched point to the current wall."""
 
-    def __init__(self, mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol: float):
+    def __init__(self, mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol: float,
+                 d: np.ndarray, pinned: np.ndarray):
         from vesselhex.fidelity import wall_triangles
         from vesselhex.mesh.untangle import sampled_validity
 
         self.mesh, self.surface, self.tol = mesh, surface, tol
         self.X = np.array(mesh.points, dtype=np.float64)
-        self.targets, self.radius = targets, radius
+        self.targets, self.radius, self.d = targets, radius, d
         wall = mesh.bface_tag == 1
         self.T = wall_triangles(mesh)
-        self.d = _distances(targets, self.X, self.T) / radius
         wall_nodes = np.unique(mesh.bfaces[wall])
-        self.pinned = np.zeros(len(self.X), dtype=bool)
+        self.pinned = pinned.copy()
         self.pinned[np.unique(mesh.bfaces[~wall])] = True
         self.on_wall = np.zeros(len(self.X), dtype=bool)
         self.on_wall[wall_nodes] = True
@@ -209,7 +211,7 @@ class _Capture:
             Xt = self.X.copy()
             Xt[nb] = Y
             rep = untangle(dataclasses.replace(self.mesh, points=Xt), seed=seed, time_limit=time_limit,
-                           surface=surface, pinned=pinned)
+                           surface=surface, pinned=pinned, max_iter=RELAX_ITER)
             if rep["after"]:
                 continue
             changed = np.flatnonzero(np.any(Xt != self.X, axis=1))
@@ -294,14 +296,28 @@ def capture(mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol
     "max_after": the targets' largest distance after (local radii), "nodes_moved",
     "max_move": the longest node move in local radii}.
     """
+    from vesselhex.fidelity import wall_triangles
+    from vesselhex.mesh.untangle import _submesh
+
     targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
     radius = np.asarray(radius, dtype=np.float64).reshape(-1)
-    c = _Capture(mesh, surface, targets, radius, tol)
-    over = np.flatnonzero(c.d > tol)
+    X = np.array(mesh.points, dtype=np.float64)
+    d = _distances(targets, X, wall_triangles(mesh)) / radius
+    over = np.flatnonzero(d > tol)
     info = {"tol": float(tol), "points_over": int(over.size), "captured": 0, "still_over": int(over.size),
-            "max_after": float(c.d.max()) if c.d.size else 0.0, "nodes_moved": 0, "max_move": 0.0}
+            "max_after": float(d.max()) if d.size else 0.0, "nodes_moved": 0, "max_move": 0.0}
     if over.size == 0:
-        return c.X, info
+        return X, info
+    # the work is done on the cells within REGION local radii of the points missed, as a mesh of
+    # their own (untangle._submesh) whose nodes shared with the other cells stay where they are;
+    # its points are those whose nearest wall point is on its wall
+    near = cKDTree(X[mesh.cells[:, 0]]).query_ball_point(targets[over], REGION * radius[over])
+    cid = np.unique(np.concatenate([np.asarray(c, dtype=np.int64) for c in near]))
+    sub, used, shared = _submesh(mesh, cid)
+    d_sub = _distances(targets, sub.points, wall_triangles(sub)) / radius
+    mine = np.flatnonzero(d_sub <= d * (1.0 + 1e-12))
+    c = _Capture(sub, surface, targets[mine], radius[mine], tol, d[mine], shared)
+    targets, radius = c.targets, c.radius
     start = c.X.copy()
     failed_at: dict[int, int] = {}  # point -> moves made when it failed
     moves: list[np.ndarray] = []  # where nodes were moved to
@@ -333,7 +349,8 @@ def capture(mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol
             info["captured"] += 1
         if len(moves) == made or tried >= max_points or time.perf_counter() - t0 > time_limit or streak >= STALL:
             break
-    still = c.d > tol
-    info.update(still_over=int(still.sum()), max_after=float(c.d.max()),
+    d[mine] = c.d
+    X[used] = c.X
+    info.update(still_over=int(np.count_nonzero(d > tol)), max_after=float(d.max()),
                 nodes_moved=int(np.count_nonzero(np.any(c.X != start, axis=1))))
-    return c.X, info
+    return X, info
