@@ -89,7 +89,8 @@ def closed_volume(V: np.ndarray, F: np.ndarray) -> float:
 
 
 # Known gaps of the shared surfaces: none at present (the coronary phantom's sharp carinas, cut
-# by up to 0.20 r before wall nodes were moved onto them, are followed: test_capture_*)
+# by up to 0.20 r before wall nodes were moved onto them, are followed: test_wall_fidelity here,
+# and capture itself against a known ridge in test_capture.py)
 KNOWN_GAPS: dict = {}
 
 
