@@ -387,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "mesh is kept when it misses less and is as valid)")
     m.add_argument("--no-capture", action="store_false", dest="capture",
                    help="surface input: do not move wall nodes onto the points of the surface (sharp crests, "
-                        "spike vertices) that the mesh wall misses by more than 0.1 local radii (by default "
+                        "spike vertices) that the mesh wall misses by more than 0.09 local radii (by default "
                         "a node near each is moved onto it, along the surface, wherever every element "
                         "touched stays valid)")
     m.add_argument("--pictures", default=None, metavar="DIR",

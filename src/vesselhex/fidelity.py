@@ -5,7 +5,8 @@ densified along its segments. Two directions are measured:
 - wall nodes -> input wall: how well the nodes were projected (should be ~1e-9);
 - input wall -> mesh wall: area-weighted random samples of the input wall (caps excluded), its
   vertices, and a lattice 0.05 r fine on the triangles beside its crests (crest_samples), to
-  the mesh's wall, each wall quad split into the 2 p^2 triangles of its node lattice. This catches what the blocks do not follow: a branch cut short, a fin or blade of
+  the mesh's wall, each wall quad split into the 2 p^2 triangles of its node lattice. This
+  catches what the blocks do not follow: a branch cut short, a fin or blade of
   the input finer than the blocks, the tip of a sharp crest. Samples further than `tol` are
   grouped into clusters (one per place), each with the input's thickness there (the solid
   across it, outwards) and how sharply its triangles meet there, so a report can say what was
@@ -84,7 +85,6 @@ def wall_samples(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0,
     return np.concatenate([s, V[vs], c]), np.concatenate([f, fv, fc]).astype(np.int64), on_face
 
 
-
 def crest_samples(V: np.ndarray, F: np.ndarray, skeleton: Skeleton, angle: float = 30.0,
                   spacing: float = 0.05) -> np.ndarray:
     """(k, 3) points on a lattice over every triangle of F touching an edge whose two triangles'
@@ -112,6 +112,7 @@ def crest_samples(V: np.ndarray, F: np.ndarray, skeleton: Skeleton, angle: float
         out.append((Pm[:, None, 0] + u[None, :, None] * (Pm[:, None, 1] - Pm[:, None, 0])
                     + v[None, :, None] * (Pm[:, None, 2] - Pm[:, None, 0])).reshape(-1, 3))
     return np.concatenate(out)
+
 
 @njit(parallel=True, cache=True)
 def _volume_kernel(points, cells, Vm, D, w, out):  # pragma: no cover (compiled)
@@ -233,7 +234,7 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     (not the caps). surface: the implicit surface the mesh was projected on (for the thickness of
     the input where it is missed; optional). The input wall is sampled at n_samples random
     points (seed), at its vertices and, with `crests`, on its crests (wall_samples); samples: (n, 3)
-    points of the input wall to use instead.
+    points of the input wall to use instead, or what wall_samples(V, F[wall_faces], ...) returned.
     Returns a JSON-ready dict (distances in local radii):
     nodes_to_surface_max, surface_to_wall {max, p999, median, n_over, n}, tol, far [{centre,
     samples, max, thickness, thickness_at, crest_angle}] (worst first; the solid's thickness
@@ -249,6 +250,8 @@ def wall_fidelity(mesh: HexMesh, V: np.ndarray, F: np.ndarray, wall_faces: np.nd
     d_nodes = np.sqrt(igl.point_mesh_squared_distance(xn, V, Fw)[0]) / local_radius(skeleton, xn)
     if samples is None:
         s, f, on_face = wall_samples(V, Fw, n_samples, seed, skeleton if crests else None)
+    elif isinstance(samples, tuple):
+        s, f, on_face = samples
     else:
         s = np.asarray(samples, dtype=np.float64)
         f = igl.point_mesh_squared_distance(s, V, Fw)[1]

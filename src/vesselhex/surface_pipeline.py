@@ -76,7 +76,6 @@ def _with_inlet(skeleton: Skeleton, caps: list, cap_term: dict[int, int], option
     return Skeleton(points=skeleton.points, radii=skeleton.radii, edges=skeleton.edges, names=names)
 
 
-
 def _near_junctions(sk: Skeleton, places: list) -> tuple:
     """The places (k, 3) near a junction point (blocks.build.within_reach), as (x, y, z) tuples
     (BlockOptions.four_layers_near)."""
@@ -106,16 +105,15 @@ def _better(new: dict, old: dict) -> bool:
             and new["max"] < (1.0 - RETRY_GAIN) * old["max"])
 
 
-def capture_missed(mesh, sdf, ps, sk: Skeleton):
-    """mesh.capture of the input wall's points (fidelity.wall_samples, with its crests) that the
-    mesh wall misses by more than CAPTURE_MARGIN x fidelity.TOL (between the points, the wall
-    can be a little further): (the mesh, its wall nodes moved onto them where that is valid,
-    capture's info)."""
-    from vesselhex.fidelity import N_SAMPLES, TOL, local_radius, wall_samples
+def capture_missed(mesh, sdf, samples: np.ndarray, sk: Skeleton):
+    """mesh.capture of the input wall's points `samples` (k, 3) (fidelity.wall_samples, with its
+    crests) that the mesh wall misses by more than CAPTURE_MARGIN x fidelity.TOL (between the
+    points, the wall can be a little further): (the mesh, its wall nodes moved onto them where
+    that is valid, capture's info)."""
+    from vesselhex.fidelity import TOL, local_radius
     from vesselhex.mesh.capture import capture
 
-    s = wall_samples(ps.V, ps.F[ps.wall_faces], N_SAMPLES, 0, sk)[0]
-    X, info = capture(mesh, sdf, s, local_radius(sk, s), tol=CAPTURE_MARGIN * TOL)
+    X, info = capture(mesh, sdf, samples, local_radius(sk, samples), tol=CAPTURE_MARGIN * TOL)
     return (dataclasses.replace(mesh, points=X) if info["captured"] else mesh), info
 
 
@@ -132,10 +130,10 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
     retry: where the mesh misses the input by more than 0.1 r and its junctions have two block
     layers per half-tube, mesh once more with four at the junctions near the places missed (at
     every junction when none is near) and keep the better (report["fidelity_retry"]).
-    capture: move wall nodes onto the input's points the mesh wall misses by more than 0.1 r
+    capture: move wall nodes onto the input's points the mesh wall misses by more than 0.09 r
     (capture_missed; report["capture"]), before the fidelity is measured and before any retry.
     """
-    from vesselhex.fidelity import far_message, wall_fidelity
+    from vesselhex.fidelity import N_SAMPLES, far_message, wall_fidelity, wall_samples
     from vesselhex.implicit.sdf import SignedDistanceSurface
     from vesselhex.pipeline import Result, Timer, block_variants, build_and_mesh, check_order
     from vesselhex.quality import quality_report
@@ -163,20 +161,23 @@ def mesh_surface_file(path: str | Path, order: int = 2, n_el: int = 2, block_opt
     planes = {t: (np.asarray(ps.caps[c].centre, float), np.asarray(ps.caps[c].normal, float))
               for c, t in cap_term.items()}
 
+    # the points the fidelity is measured at, which capture takes too (the same for a retry)
+    samples = wall_samples(ps.V, ps.F[ps.wall_faces], N_SAMPLES, 0, sk)
+
     def attempt(options, auto):
         blocks, mesh, info = build_and_mesh(sk, sdf, order, n_el, options, progress, timer,
                                             terminal_planes=planes or None, auto=auto)
         captured = None
         if capture:
             with timer("capture"):
-                mesh, captured = capture_missed(mesh, sdf, ps, sk)
+                mesh, captured = capture_missed(mesh, sdf, samples[0], sk)
         with timer("quality"):
             report = quality_report(mesh, n_not_proven=None if captured and captured["captured"] else info["uncertified"])
         report["block_variant"] = info
         if captured is not None:
             report["capture"] = captured
         with timer("fidelity"):
-            report["fidelity"] = wall_fidelity(mesh, ps.V, ps.F, ps.wall_faces, sk, surface=sdf)
+            report["fidelity"] = wall_fidelity(mesh, ps.V, ps.F, ps.wall_faces, sk, surface=sdf, samples=samples)
         return blocks, mesh, report
 
     def recorded(options, auto):

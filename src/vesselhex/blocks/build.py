@@ -512,8 +512,8 @@ def _push_folded_junctions(skeleton, surface, opt: BlockOptions, terminal_planes
     if blocks.n_blocks > PUSH_MAX_BLOCKS:
         return blocks
     push = {tuple(p[:3]): p[3] for p in np.asarray(opt.push_out, dtype=float).reshape(-1, 4)}
+    js, n_folded = _folded_junctions(blocks)
     for _ in range(PUSH_ROUNDS):
-        js, n_folded = _folded_junctions(blocks)
         if not js.size:
             break
         for j in js:
@@ -526,9 +526,12 @@ def _push_folded_junctions(skeleton, surface, opt: BlockOptions, terminal_planes
                 again = _build_blocks(skeleton, surface, trial, terminal_planes, exclude)
         except MeshingError:
             break
-        if not isinstance(again, BlockStructure) or _folded_junctions(again)[1] >= n_folded:
+        if not isinstance(again, BlockStructure):
             break
-        blocks = again
+        js_again, n_again = _folded_junctions(again)
+        if n_again >= n_folded:
+            break
+        blocks, js, n_folded = again, js_again, n_again
     return blocks
 
 

@@ -290,11 +290,13 @@ class SignedDistanceSurface:
                 c, _ = self._closest(y[on_rim], self._wall_tree, self._wallF)
                 res[on_rim] = np.linalg.norm(y[on_rim] - c, axis=1)
             left = left[~ok]
+        stale = False  # y[left] moved since res[left] was measured
         for _ in range(3):
             if not left.size:
                 break
             c, i = self._closest(y[left], self._wall_tree, self._wallF)
             res[left] = np.linalg.norm(y[left] - c, axis=1)
+            stale = False
             g = np.einsum("ij,ij->i", wall_normals[i], N[left])
             flat = np.flatnonzero((1.0 - g * g <= 1e-6) & (res[left] > ON_SURFACE * sc[left]))
             if not flat.size:
@@ -304,7 +306,8 @@ class SignedDistanceSurface:
             if not ok.any():
                 break
             y[a[ok]] = z[ok]
-        if left.size:
+            stale = True
+        if stale:
             c, _ = self._closest(y[left], self._wall_tree, self._wallF)
             res[left] = np.linalg.norm(y[left] - c, axis=1)
         conv = res <= tol * sc

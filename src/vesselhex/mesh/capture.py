@@ -20,13 +20,15 @@ and moves a wall node near each onto the input there:
   point over tol that was not (or further than it was), every element it touches is provably
   valid (Bezier lower bound of det J > 0) and keeps a scaled Jacobian of at least
   min(SJ_FLOOR, what it was). Of the moves of the nearest candidate that has any that count,
-  the one leaving the best scaled Jacobian is made. When every candidate move folds an element, the RELAX_TRIES least folded (of those
-  that would capture the point) are tried again with the interior nodes around untangled
-  (mesh.untangle, every boundary node fixed).
+  the one leaving the best scaled Jacobian is made. When every candidate move folds an element,
+  the RELAX_TRIES least folded (of those that would capture the point) are tried again with
+  the nodes around untangled (mesh.untangle, RELAX_ITER iterations per stage): the interior
+  ones, every boundary node fixed; then the wall nodes sliding too.
 
-Every wall node stays on the surface; cap nodes do not move. PASSES passes, each over the points
-still over tol; a point whose moves all failed (and those within SKIP of it) is tried again
-only after a node near it moved.
+Every wall node stays on the surface; cap nodes do not move. The work is done on the cells
+within REGION local radii of the points missed. PASSES passes, each over the points still over
+tol; a point whose moves all failed (and those within SKIP of it) is tried again only after a
+node near it moved; at most MAX_POINTS points, and none after STALL failures in a row.
 """
 from __future__ import annotations
 
@@ -38,7 +40,9 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from vesselhex.fidelity import wall_triangles
 from vesselhex.mesh.hexmesh import HexMesh
+from vesselhex.mesh.untangle import _submesh, curved_validity, sampled_validity, untangle
 
 TOL = 0.1              # local radii: input points further from the mesh wall are captured
 CAPTURED = 0.8         # x tol: a move counts when it leaves its point at most this far from the wall
@@ -94,9 +98,6 @@ class _Capture:
 
     def __init__(self, mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol: float,
                  d: np.ndarray, pinned: np.ndarray):
-        from vesselhex.fidelity import wall_triangles
-        from vesselhex.mesh.untangle import sampled_validity
-
         self.mesh, self.surface, self.tol = mesh, surface, tol
         self.X = np.array(mesh.points, dtype=np.float64)
         self.targets, self.radius, self.d = targets, radius, d
@@ -113,22 +114,18 @@ class _Capture:
                                          (mesh.cells.ravel(), np.repeat(np.arange(mesh.n_cells), nc))),
                                         shape=(len(self.X), mesh.n_cells))
         self.graph = lattice_graph(self.X, mesh.cells, int(mesh.order))
-        V, F = np.asarray(surface.V), np.asarray(surface.F)
-        n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-        self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
         # the trees hold the starting positions: queries add `slack`, the longest move so far
         self.wall_tree, self.tri_tree = cKDTree(self.X[self.movable]), cKDTree(self.X[self.T[:, 0]])
         self.target_tree = cKDTree(targets)
         self.slack = 0.0
         self.sj = np.full(mesh.n_cells, np.inf)  # scaled Jacobian of the cells, where computed
         self._sj_known = np.zeros(mesh.n_cells, dtype=bool)
-        self._sampled_validity = sampled_validity
 
     # ------------------------------------------------------------------ quality of a trial
     def _sj_before(self, cells: np.ndarray) -> float:
         new = cells[~self._sj_known[cells]]
         if new.size:
-            self.sj[new] = self._sampled_validity(dataclasses.replace(self.mesh, points=self.X), cells=new)[0]
+            self.sj[new] = sampled_validity(dataclasses.replace(self.mesh, points=self.X), cells=new)[0]
             self._sj_known[new] = True
         return float(self.sj[cells].min())
 
@@ -137,13 +134,11 @@ class _Capture:
         None when a touched cell is folded or not provably valid (then (count, nb, Y, those
         cells) is appended to `folded`, if given) or its scaled Jacobian fell below
         min(SJ_FLOOR, before). The Bezier bound is computed only for moves that pass the rest."""
-        from vesselhex.mesh.untangle import curved_validity
-
         cells = np.unique(self.node_cells[nb].indices)
         X_try = self.X.copy()
         X_try[nb] = Y
         m = dataclasses.replace(self.mesh, points=X_try)
-        sj = self._sampled_validity(m, cells=cells)[0]
+        sj = sampled_validity(m, cells=cells)[0]
         bad = ~(sj > 0)
         if not bad.any():
             if sj.min() < min(SJ_FLOOR, self._sj_before(cells)):
@@ -174,7 +169,7 @@ class _Capture:
         if ow.any():
             back, fb = self.surface.closest(Y[ow])
             own = self.surface.closest(X[nb[ow]])[1]
-            if np.any(np.einsum("ij,ij->i", self.normals[fb], self.normals[own]) < FLIP):
+            if np.any(np.einsum("ij,ij->i", self.surface.face_normals[fb], self.surface.face_normals[own]) < FLIP):
                 return None
             Y[ow] = back
         Y[nb == n0] = dest
@@ -200,8 +195,6 @@ class _Capture:
         interior ones, every boundary node fixed; then with the wall nodes sliding on the
         surface too (n0, caps and the nodes moved onto points before stay). As judge, or None
         (also when the sliding took the wall off point k or another point: fits)."""
-        from vesselhex.mesh.untangle import untangle
-
         _, nb, Y, bad = folded
         seed = np.zeros(self.mesh.n_cells, dtype=bool)
         seed[bad] = True
@@ -288,7 +281,7 @@ def capture(mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol
     mesh wall misses by more than tol x radius (k,) (local radii in length units), as the
     module's docstring says.
 
-    surface: the SignedDistanceSurface the wall nodes lie on (V, F, closest). At most
+    surface: the SignedDistanceSurface the wall nodes lie on (closest, face_normals). At most
     max_points points are tried, and none after time_limit seconds or STALL failures in a
     row. mesh is not modified.
     Returns (points (N, 3), info) with info = {"tol", "points_over": targets over tol before,
@@ -296,9 +289,6 @@ def capture(mesh: HexMesh, surface, targets: np.ndarray, radius: np.ndarray, tol
     "max_after": the targets' largest distance after (local radii), "nodes_moved",
     "max_move": the longest node move in local radii}.
     """
-    from vesselhex.fidelity import wall_triangles
-    from vesselhex.mesh.untangle import _submesh
-
     targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
     radius = np.asarray(radius, dtype=np.float64).reshape(-1)
     X = np.array(mesh.points, dtype=np.float64)
